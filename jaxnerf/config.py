@@ -1,0 +1,260 @@
+"""The one config object: a frozen dataclass built from absl flags, saved as JSON.
+
+Every training option is a field here with its help text; `define_flags` turns the
+fields into absl flags, so the flags, the saved `config.json` and the object passed
+into jitted code can never drift apart. The dataclass is hashable, so it can be a
+static argument of `jax.jit`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Any
+
+from jaxnerf.errors import ConfigError
+
+# Fields that do not change what is trained: a resumed run may change them freely.
+SAFE_TO_CHANGE_ON_RESUME = frozenset(
+    {
+        "data_dir",
+        "train_dir",
+        "max_steps",
+        "print_every",
+        "checkpoint_every",
+        "keep_checkpoints",
+        "chunk",
+        "eval_at_end",
+        "eval_max_images",
+    }
+)
+
+
+# Fields that jitted code never reads.
+_NOT_COMPILED = SAFE_TO_CHANGE_ON_RESUME - {"max_steps"}
+
+
+def _field(default: Any, help_text: str) -> Any:
+    return dataclasses.field(default=default, metadata={"help": help_text})
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """All options of a run. Defaults are the paper's Blender setup."""
+
+    # Data.
+    dataset: str = _field("blender", "Dataset format: 'blender' (nerf_synthetic layout).")
+    data_dir: str = _field(
+        "", "Scene folder. Empty: the built-in procedural scene and demo preset."
+    )
+    train_dir: str = _field("", "Run folder for checkpoints, logs and config. Empty: a fresh one.")
+    factor: int = _field(1, "Integer image downsampling factor (area averaging).")
+    white_background: bool = _field(True, "Composite RGBA images (and renders) on white.")
+    near: float = _field(2.0, "Near bound of the samples along each ray.")
+    far: float = _field(6.0, "Far bound of the samples along each ray.")
+    pixel_centers: bool = _field(False, "Cast rays through pixel centres (paper code: corners).")
+    # Sampling.
+    batch_size: int = _field(4096, "Rays per training step, drawn from all training images.")
+    num_coarse_samples: int = _field(64, "Stratified samples per ray for the coarse network.")
+    num_fine_samples: int = _field(
+        128, "Importance samples per ray for the fine network (0: none)."
+    )
+    lindisp: bool = _field(False, "Space the stratified samples linearly in disparity.")
+    density_noise: float = _field(0.0, "Std of Gaussian noise on raw density while training.")
+    # Encoding and network.
+    num_freqs_xyz: int = _field(10, "Positional-encoding frequencies L for points (0: no PE).")
+    num_freqs_dir: int = _field(4, "Positional-encoding frequencies L for view directions.")
+    include_input: bool = _field(True, "Keep the raw input beside its encoding (paper code).")
+    use_viewdirs: bool = _field(True, "Condition colour on the view direction.")
+    net_depth: int = _field(8, "Layers of the trunk MLP.")
+    net_width: int = _field(256, "Units per trunk layer.")
+    skip_layer: int = _field(4, "Trunk layer after which the encoded input is fed in again.")
+    net_depth_viewdirs: int = _field(1, "Layers of the view-direction branch.")
+    net_width_viewdirs: int = _field(128, "Units per view-direction layer.")
+    # Optimisation.
+    lr_init: float = _field(5e-4, "Initial learning rate (log-linear decay to lr_final).")
+    lr_final: float = _field(5e-6, "Learning rate at max_steps.")
+    lr_warmup_steps: int = _field(0, "Steps of warm-up from lr_warmup_mult * lr (0: none).")
+    lr_warmup_mult: float = _field(0.01, "Learning-rate multiplier at the start of warm-up.")
+    max_steps: int = _field(300000, "Training steps.")
+    seed: int = _field(0, "Seed for initialisation and every random draw of training.")
+    # Run management.
+    print_every: int = _field(100, "Steps between progress lines and metrics.jsonl rows.")
+    checkpoint_every: int = _field(5000, "Steps between checkpoints.")
+    keep_checkpoints: int = _field(3, "Newest checkpoints kept on disk.")
+    chunk: int = _field(4096, "Rays per rendering chunk at evaluation.")
+    eval_at_end: bool = _field(False, "Evaluate on the test split when training ends.")
+    eval_max_images: int = _field(0, "Test images evaluated by eval_at_end (0: all).")
+
+    def validate(self) -> Config:
+        """Raises ConfigError naming the flag when a value is out of range."""
+        positive = [
+            "batch_size",
+            "num_coarse_samples",
+            "net_depth",
+            "net_width",
+            "net_width_viewdirs",
+            "max_steps",
+            "print_every",
+            "checkpoint_every",
+            "keep_checkpoints",
+            "chunk",
+            "factor",
+        ]
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ConfigError(
+                    f"--{name} must be a positive integer, got {getattr(self, name)}."
+                )
+        non_negative = [
+            "num_fine_samples",
+            "num_freqs_xyz",
+            "num_freqs_dir",
+            "net_depth_viewdirs",
+            "lr_warmup_steps",
+            "eval_max_images",
+            "seed",
+        ]
+        for name in non_negative:
+            if getattr(self, name) < 0:
+                raise ConfigError(f"--{name} must be >= 0, got {getattr(self, name)}.")
+        if self.dataset not in ("blender",):
+            raise ConfigError(f"--dataset must be 'blender', got {self.dataset!r}.")
+        if not 0 <= self.near < self.far:
+            raise ConfigError(f"Need 0 <= --near < --far, got near={self.near}, far={self.far}.")
+        if self.lindisp and self.near <= 0:
+            raise ConfigError("--lindisp needs --near > 0 (disparity 1/near must be finite).")
+        if self.num_coarse_samples < 2 and self.num_fine_samples > 0:
+            raise ConfigError("Hierarchical sampling needs --num_coarse_samples >= 2.")
+        if self.num_fine_samples > 0 and self.num_coarse_samples < 3:
+            raise ConfigError("--num_fine_samples > 0 needs --num_coarse_samples >= 3.")
+        if not self.include_input and self.num_freqs_xyz == 0:
+            raise ConfigError("--num_freqs_xyz=0 needs --include_input, or the MLP sees nothing.")
+        if not 0 <= self.skip_layer:
+            raise ConfigError(f"--skip_layer must be >= 0, got {self.skip_layer}.")
+        if not (self.lr_init > 0 and self.lr_final > 0):
+            raise ConfigError("--lr_init and --lr_final must be positive.")
+        if self.density_noise < 0:
+            raise ConfigError(f"--density_noise must be >= 0, got {self.density_noise}.")
+        return self
+
+    def for_compile(self) -> Config:
+        """This config with the run-management fields at their defaults.
+
+        Jitted functions take the config as a static argument; this keeps a change of
+        folder or print interval from triggering a recompile.
+        """
+        defaults = {f.name: f.default for f in dataclasses.fields(self) if f.name in _NOT_COMPILED}
+        return dataclasses.replace(self, **defaults)
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Writes the config as JSON atomically (temp file, then rename)."""
+        tmp = f"{path}.tmp"
+        with open(tmp, "w") as f:
+            f.write(self.to_json() + "\n")
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Config:
+        try:
+            with open(path) as f:
+                values = json.load(f)
+        except FileNotFoundError:
+            raise ConfigError(f"No config at {path}: is this a jaxnerf train_dir?") from None
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{path} is not valid JSON ({e}); restore or delete it.") from None
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ConfigError(f"{path} has unknown fields {unknown}: written by another version?")
+        return cls(**values)
+
+
+# The built-in scene's preset: the README's first command, under 10 minutes on 2 CPU
+# cores. experiments/demo.flags holds the same values (a test keeps them equal).
+DEMO_PRESET: dict[str, Any] = {
+    "batch_size": 1024,
+    "num_coarse_samples": 32,
+    "num_fine_samples": 64,
+    "net_depth": 4,
+    "net_width": 128,
+    "skip_layer": 2,
+    "net_width_viewdirs": 64,
+    "lr_init": 2e-3,
+    "lr_final": 1e-4,
+    "lr_warmup_steps": 50,
+    "max_steps": 1500,
+    "print_every": 100,
+    "checkpoint_every": 500,
+    "near": 2.0,
+    "far": 6.0,
+    "eval_at_end": True,
+}
+
+
+def config_fields() -> list[dataclasses.Field]:
+    return list(dataclasses.fields(Config))
+
+
+def define_flags() -> None:
+    """Defines one absl flag per Config field (call once, in an app's main module)."""
+    from absl import flags
+
+    for field in config_fields():
+        help_text = field.metadata["help"]
+        if field.type in ("bool", bool):
+            flags.DEFINE_bool(field.name, field.default, help_text)
+        elif field.type in ("int", int):
+            flags.DEFINE_integer(field.name, field.default, help_text)
+        elif field.type in ("float", float):
+            flags.DEFINE_float(field.name, field.default, help_text)
+        else:
+            flags.DEFINE_string(field.name, field.default, help_text)
+
+
+def config_from_flags(overrides_for_unset: dict[str, Any] | None = None) -> Config:
+    """Builds the Config from parsed absl flags.
+
+    overrides_for_unset: values (e.g. a preset) used for flags the user did not set
+      on the command line or in a flagfile.
+    """
+    from absl import flags
+
+    values = {}
+    for field in config_fields():
+        flag = flags.FLAGS[field.name]
+        if overrides_for_unset and field.name in overrides_for_unset and not flag.present:
+            values[field.name] = overrides_for_unset[field.name]
+        else:
+            values[field.name] = flag.value
+    return Config(**values).validate()
+
+
+def read_flagfile(path: str | os.PathLike) -> dict[str, Any]:
+    """Parses a `--name=value` flagfile into typed Config values (for presets)."""
+    types = {f.name: f.type for f in config_fields()}
+    values: dict[str, Any] = {}
+    with open(path) as f:
+        for raw_line in f:
+            line = raw_line.strip()
+            if not line or line.startswith("#"):
+                continue
+            name, has_value, value = line.removeprefix("--").partition("=")
+            if not has_value and name.startswith("no") and types.get(name[2:]) in ("bool", bool):
+                name, value = name[2:], "false"
+            if name not in types:
+                raise ConfigError(f"{path}: unknown flag --{name}.")
+            kind = types[name]
+            if kind in ("bool", bool):
+                values[name] = value.lower() in ("", "true", "1")
+            elif kind in ("int", int):
+                values[name] = int(value)
+            elif kind in ("float", float):
+                values[name] = float(value)
+            else:
+                values[name] = value
+    return values

@@ -1,0 +1,32 @@
+"""Errors for problems the user can fix (bad files, bad flags).
+
+Pure functions assume valid input; the readers and the command-line edges raise
+these, and the apps turn them into a one-paragraph message and exit code 2.
+"""
+
+
+class JaxNerfError(Exception):
+    """A problem with the user's input, with a message saying what to do."""
+
+
+class ConfigError(JaxNerfError):
+    """A flag or config value is out of range or inconsistent."""
+
+
+class DataError(JaxNerfError):
+    """A dataset file is missing, unreadable or malformed."""
+
+
+class TrainingError(JaxNerfError):
+    """Training cannot go on (e.g. the loss became non-finite)."""
+
+
+def run_main(main, argv) -> None:
+    """Runs an app's main, turning JaxNerfError into a message and exit code 2."""
+    import sys
+
+    try:
+        main(argv)
+    except JaxNerfError as e:
+        print(f"jaxnerf: error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -1,0 +1,99 @@
+"""Where to evaluate the field along each ray: stratified and importance samples."""
+
+import jax
+import jax.numpy as jnp
+
+
+def stratified_samples(
+    key: jax.Array | None,
+    near: float | jnp.ndarray,
+    far: float | jnp.ndarray,
+    num_samples: int,
+    batch_size: int,
+    randomized: bool,
+    lindisp: bool = False,
+) -> jnp.ndarray:
+    """Distances of stratified samples in [near, far].
+
+    The interval is split into num_samples bins (even in depth, or in disparity with
+    lindisp); in training one sample is drawn uniformly inside each bin, at
+    evaluation the bin edges of the paper's code are used (first at near, last at far).
+
+    key: PRNG key for the jitter; unused (may be None) when randomized is False.
+    near, far: scalars or [batch_size, 1], the bounds of each ray.
+    Returns: t_vals: [batch_size, num_samples] float32, increasing along each ray.
+    """
+    steps = jnp.linspace(0.0, 1.0, num_samples, dtype=jnp.float32)
+    if lindisp:
+        t_vals = 1.0 / (1.0 / near * (1.0 - steps) + 1.0 / far * steps)
+    else:
+        t_vals = near * (1.0 - steps) + far * steps
+    t_vals = jnp.broadcast_to(t_vals, (batch_size, num_samples))
+    if not randomized:
+        return t_vals
+    mids = 0.5 * (t_vals[..., 1:] + t_vals[..., :-1])
+    upper = jnp.concatenate([mids, t_vals[..., -1:]], axis=-1)
+    lower = jnp.concatenate([t_vals[..., :1], mids], axis=-1)
+    u = jax.random.uniform(key, (batch_size, num_samples))
+    return lower + (upper - lower) * u
+
+
+def sample_pdf(
+    key: jax.Array | None,
+    bins: jnp.ndarray,
+    weights: jnp.ndarray,
+    num_samples: int,
+    randomized: bool,
+) -> jnp.ndarray:
+    """Inverse-transform samples from a piecewise-constant PDF per ray.
+
+    bins: [batch, num_bins + 1] float32, increasing bin edges.
+    weights: [batch, num_bins] float32, non-negative (unnormalised) bin masses.
+    num_samples: samples per ray.
+    randomized: uniform random CDF values; else evenly spaced ones (deterministic).
+    Returns: [batch, num_samples] float32 samples inside [bins[0], bins[-1]], in
+      increasing order of their CDF values (so sorted when not randomized).
+    """
+    # A small floor keeps the PDF defined (uniform) where all weights are 0.
+    weights = weights + 1e-5
+    pdf = weights / jnp.sum(weights, axis=-1, keepdims=True)
+    cdf = jnp.minimum(1.0, jnp.cumsum(pdf[..., :-1], axis=-1))
+    batch = bins.shape[0]
+    cdf = jnp.concatenate([jnp.zeros((batch, 1)), cdf, jnp.ones((batch, 1))], axis=-1)
+    if randomized:
+        u = jax.random.uniform(key, (batch, num_samples))
+    else:
+        u = jnp.broadcast_to(jnp.linspace(0.0, 1.0, num_samples), (batch, num_samples))
+    # Index of the bin holding each u: count the CDF edges at or below it.
+    below = u[..., :, None] >= cdf[..., None, :]
+    index = jnp.clip(jnp.sum(below, axis=-1) - 1, 0, cdf.shape[-1] - 2)
+    cdf_lo = jnp.take_along_axis(cdf, index, axis=-1)
+    cdf_hi = jnp.take_along_axis(cdf, index + 1, axis=-1)
+    bin_lo = jnp.take_along_axis(bins, index, axis=-1)
+    bin_hi = jnp.take_along_axis(bins, index + 1, axis=-1)
+    denom = cdf_hi - cdf_lo
+    frac = jnp.where(denom > 0, (u - cdf_lo) / jnp.where(denom > 0, denom, 1.0), 0.0)
+    return bin_lo + jnp.clip(frac, 0.0, 1.0) * (bin_hi - bin_lo)
+
+
+def fine_samples(
+    key: jax.Array | None,
+    coarse_t_vals: jnp.ndarray,
+    coarse_weights: jnp.ndarray,
+    num_samples: int,
+    randomized: bool,
+) -> jnp.ndarray:
+    """Hierarchical samples: importance samples from the coarse weights, merged.
+
+    As in the paper's code, the PDF's bins are the midpoints between coarse samples
+    and its masses are the weights of the interior coarse samples.
+
+    coarse_t_vals: [batch, num_coarse] float32, sorted coarse sample distances.
+    coarse_weights: [batch, num_coarse] float32, coarse rendering weights.
+    Returns: [batch, num_coarse + num_samples] float32, sorted, gradient-free.
+    """
+    mids = 0.5 * (coarse_t_vals[..., 1:] + coarse_t_vals[..., :-1])
+    new_t = sample_pdf(key, mids, coarse_weights[..., 1:-1], num_samples, randomized)
+    t_vals = jnp.sort(jnp.concatenate([coarse_t_vals, new_t], axis=-1), axis=-1)
+    # The fine samples are positions, not a path for gradients into the coarse net.
+    return jax.lax.stop_gradient(t_vals)

@@ -1,0 +1,97 @@
+"""The train state, the learning-rate schedule, the loss and the jitted train step."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxnerf import model
+from jaxnerf import rays as rays_lib
+from jaxnerf.config import Config
+from jaxnerf.metrics import mse_to_psnr
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything a checkpoint holds: the step, the parameters, Adam's moments."""
+
+    step: jnp.ndarray
+    params: Any
+    opt_state: Any
+
+
+def learning_rate(step: jnp.ndarray | int, config: Config) -> jnp.ndarray:
+    """Log-linear decay from lr_init to lr_final over max_steps, with optional warm-up.
+
+    The warm-up (as in JaxNeRF) scales the rate by a factor rising from
+    lr_warmup_mult to 1 along a half cosine over lr_warmup_steps.
+    """
+    progress = jnp.clip(step / config.max_steps, 0.0, 1.0)
+    rate = jnp.exp(jnp.log(config.lr_init) * (1 - progress) + jnp.log(config.lr_final) * progress)
+    if config.lr_warmup_steps > 0:
+        warm = jnp.clip(step / config.lr_warmup_steps, 0.0, 1.0)
+        mult = config.lr_warmup_mult + (1 - config.lr_warmup_mult) * jnp.sin(0.5 * jnp.pi * warm)
+        rate = rate * mult
+    return rate
+
+
+def make_optimizer(config: Config) -> optax.GradientTransformation:
+    return optax.adam(functools.partial(learning_rate, config=config))
+
+
+def init_state(config: Config) -> TrainState:
+    """The state at step 0: parameters drawn from the seed, fresh Adam moments."""
+    init_key, _ = jax.random.split(jax.random.key(config.seed))
+    params = model.init_params(init_key, config)
+    opt_state = make_optimizer(config).init(params)
+    return TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=opt_state)
+
+
+def step_key(config: Config, step: jnp.ndarray) -> jax.Array:
+    """The key of training step k depends only on (seed, k): resumed runs repeat."""
+    _, train_key = jax.random.split(jax.random.key(config.seed))
+    return jax.random.fold_in(train_key, step)
+
+
+def loss_fn(
+    params: Any, key: jax.Array, rays: rays_lib.Rays, pixels: jnp.ndarray, config: Config
+) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
+    """Sum of the coarse and fine MSE against the pixels [batch, 3]."""
+    results = model.render_rays(params, key, rays, config, randomized=True)
+    mses = [jnp.mean((result.rgb - pixels) ** 2) for result in results]
+    stats = {"mse_coarse": mses[0], "mse": mses[-1], "acc": jnp.mean(results[-1].acc)}
+    return sum(mses), stats
+
+
+@functools.partial(jax.jit, static_argnames=("config",), donate_argnames=("state",))
+def train_step(
+    state: TrainState, all_rays: rays_lib.Rays, all_pixels: jnp.ndarray, config: Config
+) -> tuple[TrainState, dict[str, jnp.ndarray]]:
+    """One Adam step on batch_size rays drawn at random from all training rays.
+
+    all_rays: Rays with leading shape [num_rays], every training ray.
+    all_pixels: [num_rays, 3] float32, their colours.
+    Returns: the next state and {"loss", "psnr", "mse", "mse_coarse", "acc", "lr"}.
+    """
+    batch_key, render_key = jax.random.split(step_key(config, state.step))
+    index = jax.random.randint(batch_key, (config.batch_size,), 0, all_pixels.shape[0])
+    rays = jax.tree.map(lambda x: x[index], all_rays)
+    (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        state.params, render_key, rays, all_pixels[index], config
+    )
+    updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    stats = dict(stats, loss=loss, psnr=mse_to_psnr(stats["mse"]))
+    stats["lr"] = learning_rate(state.step, config)
+    return TrainState(step=state.step + 1, params=params, opt_state=opt_state), stats
+
+
+def device_rays(rays: rays_lib.Rays, pixels: np.ndarray) -> tuple[rays_lib.Rays, jnp.ndarray]:
+    """Moves the training rays to the device once, so steps only gather from them."""
+    return jax.tree.map(jnp.asarray, rays), jnp.asarray(pixels)

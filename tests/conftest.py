@@ -1,0 +1,57 @@
+"""Shared fixtures: where the real data lives, and a tiny config for fast compiles."""
+
+import os
+import pathlib
+
+import pytest
+
+from jaxnerf.config import Config
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _data_root() -> pathlib.Path | None:
+    candidates = [os.environ.get("JAXNERF_DATA"), REPO_ROOT.parent / "shared" / "data"]
+    for candidate in candidates:
+        if candidate and pathlib.Path(candidate).is_dir():
+            return pathlib.Path(candidate)
+    return None
+
+
+def _scene_dir(relative: str) -> pathlib.Path:
+    root = _data_root()
+    path = root / relative if root else None
+    if path is None or not path.is_dir():
+        message = (
+            f"real data {relative} not found under $JAXNERF_DATA or ../shared/data "
+            "(set JAXNERF_DATA to the folder holding nerf_synthetic/)"
+        )
+        if os.environ.get("CI"):
+            pytest.fail(message)
+        pytest.skip(message)
+    return path
+
+
+@pytest.fixture(scope="session")
+def lego_dir() -> pathlib.Path:
+    return _scene_dir("nerf_synthetic/lego")
+
+
+@pytest.fixture(scope="session")
+def tiny_config() -> Config:
+    """A network and sample count small enough to compile and run in a second."""
+    return Config(
+        batch_size=64,
+        num_coarse_samples=8,
+        num_fine_samples=8,
+        net_depth=2,
+        net_width=16,
+        skip_layer=0,
+        net_width_viewdirs=8,
+        num_freqs_xyz=3,
+        num_freqs_dir=2,
+        max_steps=100,
+        lr_init=5e-3,
+        lr_final=5e-4,
+        chunk=96,
+    )

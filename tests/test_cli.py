@@ -1,0 +1,63 @@
+"""The command-line apps report user errors as one message, exit code 2, no traceback."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from jaxnerf import scene
+
+
+def _run(module, *args, cwd):
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        env=env,
+        timeout=120,
+    )
+
+
+@pytest.fixture(scope="module")
+def broken_scene(tmp_path_factory):
+    root = scene.write_builtin_scene(
+        tmp_path_factory.mktemp("cli") / "s", image_size=8, num_train=2, num_val=1, num_test=1
+    )
+    (root / "transforms_train.json").write_text('{"camera_angle_x": 0.7, "frames": [')
+    return root
+
+
+def _assert_user_error(result, *fragments):
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    for fragment in fragments:
+        assert fragment in result.stderr
+
+
+def test_train_reports_missing_data_dir(tmp_path):
+    result = _run("jaxnerf.train", f"--data_dir={tmp_path / 'nowhere'}", cwd=tmp_path)
+    _assert_user_error(result, "nowhere", "does not exist", "--data_dir")
+
+
+def test_train_reports_malformed_json(tmp_path, broken_scene):
+    result = _run(
+        "jaxnerf.train", f"--data_dir={broken_scene}", f"--train_dir={tmp_path}/r", cwd=tmp_path
+    )
+    _assert_user_error(result, "transforms_train.json", "not valid JSON")
+
+
+def test_train_reports_bad_batch_size(tmp_path, broken_scene):
+    result = _run("jaxnerf.train", f"--data_dir={broken_scene}", "--batch_size=0", cwd=tmp_path)
+    _assert_user_error(result, "--batch_size must be a positive integer")
+
+
+def test_eval_reports_a_folder_that_is_no_run(tmp_path):
+    result = _run("jaxnerf.eval", f"--train_dir={tmp_path}", cwd=tmp_path)
+    _assert_user_error(result, "config.json", str(tmp_path))
+    (tmp_path / "config.json").write_text(json.dumps({"seed": 0}))
+    result = _run("jaxnerf.eval", f"--train_dir={tmp_path}", cwd=tmp_path)
+    _assert_user_error(result, "no checkpoint")

@@ -1,0 +1,25 @@
+import numpy as np
+import pytest
+
+from jaxnerf import encoding
+
+
+@pytest.mark.parametrize("num_freqs", [0, 4, 10])
+def test_values_and_size(num_freqs):
+    x = np.random.default_rng(num_freqs).uniform(-1, 1, (5, 3)).astype(np.float32)
+    out = np.asarray(encoding.positional_encoding(x, num_freqs))
+    assert out.shape == (5, 3 + 6 * num_freqs) == (5, encoding.encoded_size(3, num_freqs))
+    np.testing.assert_array_equal(out[:, :3], x)
+    x64 = x.astype(np.float64)
+    for k in range(num_freqs):
+        np.testing.assert_allclose(out[:, 3 + 3 * k : 6 + 3 * k], np.sin(2.0**k * x64), atol=2e-4)
+        cos_block = out[:, 3 + 3 * num_freqs + 3 * k : 6 + 3 * num_freqs + 3 * k]
+        np.testing.assert_allclose(cos_block, np.cos(2.0**k * x64), atol=2e-4)
+
+
+def test_without_input():
+    x = np.array([[0.25, -0.5]], np.float32)
+    out = np.asarray(encoding.positional_encoding(x, 2, include_input=False))
+    expected = np.concatenate([np.sin([0.25, -0.5, 0.5, -1.0]), np.cos([0.25, -0.5, 0.5, -1.0])])
+    np.testing.assert_allclose(out[0], expected, atol=1e-6)
+    assert encoding.encoded_size(2, 2, include_input=False) == 8

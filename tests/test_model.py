@@ -1,0 +1,89 @@
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxnerf import encoding, model, rays
+from jaxnerf.config import Config
+
+
+def _random_rays(n, seed=0):
+    rng = np.random.default_rng(seed)
+    origins = rng.normal(size=(n, 3)).astype(np.float32) * 0.1 + [0, 0, 4]
+    directions = rng.normal(size=(n, 3)).astype(np.float32) * 0.3 + [0, 0, -1]
+    return rays.Rays(origins, directions, np.asarray(rays.unit_vectors(directions)))
+
+
+def test_chunked_render_equals_unchunked(tiny_config):
+    params = model.init_params(jax.random.key(0), tiny_config)
+    batch = _random_rays(250)  # Not a multiple of the chunk: the last is padded.
+    chunked = model.render_image(params, batch, tiny_config, chunk=96)
+    whole = model.render_rays(params, None, batch, tiny_config, randomized=False)[-1]
+    np.testing.assert_allclose(chunked["rgb"], whole.rgb, atol=1e-6)
+    np.testing.assert_allclose(chunked["depth"], whole.depth, atol=1e-5)
+    np.testing.assert_allclose(chunked["acc"], whole.acc, atol=1e-6)
+    image_rays = jax.tree.map(lambda x: x[:240].reshape(12, 20, 3), batch)
+    image = model.render_image(params, image_rays, tiny_config, chunk=64)
+    assert image["rgb"].shape == (12, 20, 3)
+    np.testing.assert_allclose(image["rgb"].reshape(-1, 3), whole.rgb[:240], atol=1e-6)
+
+
+def _reference_mlp(params, points_enc, viewdirs_enc, cfg):
+    """The paper's MLP written plainly: concatenations, directions per sample."""
+
+    def dense(name, x):
+        layer = params[name]
+        return x @ layer["kernel"] + layer.get("bias", 0.0)
+
+    x = points_enc
+    for i in range(cfg.net_depth):
+        x = jax.nn.relu(dense(f"trunk_{i}", x))
+        if i == cfg.skip_layer:
+            x = jnp.concatenate([points_enc, x], -1)
+    density = dense("density", x)[..., 0]
+    feature = dense("feature", x)
+    dirs = jnp.broadcast_to(viewdirs_enc[:, None], (*points_enc.shape[:2], viewdirs_enc.shape[-1]))
+    joint_kernel = jnp.concatenate(
+        [params["viewdirs_0"]["kernel"], params["viewdirs_0_dir"]["kernel"]], 0
+    )
+    x = jax.nn.relu(
+        jnp.concatenate([feature, dirs], -1) @ joint_kernel + params["viewdirs_0"]["bias"]
+    )
+    return dense("rgb", x), density
+
+
+def test_mlp_matches_plain_reference(tiny_config):
+    cfg = dataclasses.replace(tiny_config, net_depth=3, skip_layer=1)
+    params = model.init_params(jax.random.key(1), cfg)["coarse"]
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(5, 7, 3)).astype(np.float32)
+    dirs = rng.normal(size=(5, 3)).astype(np.float32)
+    points_enc = encoding.positional_encoding(points, cfg.num_freqs_xyz)
+    dirs_enc = encoding.positional_encoding(dirs, cfg.num_freqs_dir)
+    rgb, density = model.make_mlp(cfg).apply({"params": params}, points_enc, dirs_enc)
+    ref_rgb, ref_density = _reference_mlp(params, points_enc, dirs_enc, cfg)
+    np.testing.assert_allclose(rgb, ref_rgb, atol=1e-5)
+    np.testing.assert_allclose(density, ref_density, atol=1e-5)
+    assert params["trunk_2"]["kernel"].shape[0] == cfg.net_width + points_enc.shape[-1]
+
+
+def test_without_fine_network_or_viewdirs(tiny_config):
+    cfg = dataclasses.replace(tiny_config, num_fine_samples=0, use_viewdirs=False)
+    params = model.init_params(jax.random.key(0), cfg)
+    assert set(params) == {"coarse"} and "feature" not in params["coarse"]
+    results = model.render_rays(params, jax.random.key(1), _random_rays(4), cfg, True)
+    assert len(results) == 1 and results[0].weights.shape == (4, cfg.num_coarse_samples)
+
+
+def test_paper_network_shape():
+    # 8 layers of 256 with the 63-wide input fed again after layer 4 (index 4), a
+    # 27-wide direction encoding meeting the 256 feature in a 128 layer.
+    params = model.init_params(jax.random.key(0), Config())
+    assert set(params) == {"coarse", "fine"}
+    kernels = {name: layer["kernel"].shape for name, layer in params["fine"].items()}
+    assert kernels["trunk_0"] == (63, 256) and kernels["trunk_4"] == (256, 256)
+    assert kernels["trunk_5"] == (256 + 63, 256) and "trunk_8" not in kernels
+    assert kernels["density"] == (256, 1) and kernels["feature"] == (256, 256)
+    assert kernels["viewdirs_0"] == (256, 128) and kernels["viewdirs_0_dir"] == (27, 128)
+    assert kernels["rgb"] == (128, 3)

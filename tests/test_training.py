@@ -1,0 +1,112 @@
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from jaxnerf import checkpoints, datasets, scene, training
+from jaxnerf import eval as eval_lib
+from jaxnerf import train as train_lib
+
+
+@pytest.fixture(scope="module")
+def tiny_scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene")
+    return scene.write_builtin_scene(root / "s", image_size=16, num_train=12, num_val=1, num_test=2)
+
+
+@pytest.fixture(scope="module")
+def scene_config(tiny_config, tiny_scene):
+    return dataclasses.replace(tiny_config, data_dir=str(tiny_scene), print_every=10)
+
+
+def _leaves_equal(a, b):
+    return all(
+        np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+
+
+def test_train_steps_lower_the_loss(scene_config):
+    split = datasets.load_blender(scene_config.data_dir, "train")
+    all_rays, all_pixels = training.device_rays(*datasets.split_rays(split))
+    cfg = scene_config.for_compile()
+    state = training.init_state(cfg)
+    losses = []
+    for _ in range(60):
+        state, stats = training.train_step(state, all_rays, all_pixels, cfg)
+        losses.append(float(stats["loss"]))
+    assert int(state.step) == 60
+    assert np.mean(losses[-10:]) < 0.6 * np.mean(losses[:10])
+
+
+def test_step_randomness_depends_only_on_seed_and_step(scene_config):
+    a = training.step_key(scene_config, 5)
+    b = training.step_key(dataclasses.replace(scene_config, max_steps=7), 5)
+    c = training.step_key(scene_config, 6)
+    assert np.array_equal(jax.random.key_data(a), jax.random.key_data(b))
+    assert not np.array_equal(jax.random.key_data(a), jax.random.key_data(c))
+
+
+def test_learning_rate_schedule(scene_config):
+    cfg = dataclasses.replace(scene_config, lr_init=1e-2, lr_final=1e-4, max_steps=100)
+    np.testing.assert_allclose(training.learning_rate(0, cfg), 1e-2, rtol=1e-6)
+    np.testing.assert_allclose(training.learning_rate(50, cfg), 1e-3, rtol=1e-5)
+    np.testing.assert_allclose(training.learning_rate(100, cfg), 1e-4, rtol=1e-5)
+    warm = dataclasses.replace(cfg, lr_warmup_steps=10, lr_warmup_mult=0.1)
+    np.testing.assert_allclose(training.learning_rate(0, warm), 1e-3, rtol=1e-5)
+    np.testing.assert_allclose(training.learning_rate(50, warm), 1e-3, rtol=1e-5)
+
+
+def test_checkpoint_round_trip(scene_config, tmp_path):
+    state = training.init_state(scene_config)
+    state = state.replace(step=state.step + 7)
+    checkpointer = checkpoints.Checkpointer(tmp_path, keep=2)
+    checkpointer.save(state)
+    other = training.init_state(dataclasses.replace(scene_config, seed=3))
+    assert not _leaves_equal(other.params, state.params)
+    restored = checkpointer.restore(other)
+    assert int(restored.step) == 7
+    assert _leaves_equal(restored.params, state.params)
+    assert _leaves_equal(restored.opt_state, state.opt_state)
+    checkpointer.close()
+
+
+def test_resume_equals_uninterrupted_run(scene_config, tmp_path):
+    cfg = dataclasses.replace(scene_config, max_steps=24, checkpoint_every=100, keep_checkpoints=2)
+    straight = train_lib.train(dataclasses.replace(cfg, train_dir=str(tmp_path / "a")))
+    resumed_cfg = dataclasses.replace(cfg, train_dir=str(tmp_path / "b"))
+    first = train_lib.train(resumed_cfg, until_step=10)
+    assert int(first.step) == 10
+    resumed = train_lib.train(resumed_cfg)
+    assert int(resumed.step) == 24
+    assert _leaves_equal(straight.params, resumed.params)
+    assert _leaves_equal(straight.opt_state, resumed.opt_state)
+    rows = [
+        json.loads(line) for line in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
+    ]
+    assert [r["step"] for r in rows] == [10, 20, 24]
+    assert {"step", "loss", "psnr", "rays_per_sec", "lr"} <= set(rows[0])
+    assert checkpoints.Checkpointer(tmp_path / "b").latest_step() == 24
+
+
+def test_resume_refuses_a_changed_config(scene_config, tmp_path):
+    cfg = dataclasses.replace(scene_config, max_steps=2, train_dir=str(tmp_path))
+    train_lib.train(cfg)
+    with pytest.raises(train_lib.ConfigError, match="net_width"):
+        train_lib.train(dataclasses.replace(cfg, net_width=8))
+    # Safe fields may change: this continues to step 4.
+    assert int(train_lib.train(dataclasses.replace(cfg, max_steps=4, print_every=1)).step) == 4
+
+
+def test_evaluate_writes_images_and_metrics(scene_config, tmp_path):
+    cfg = dataclasses.replace(scene_config, max_steps=3, train_dir=str(tmp_path))
+    train_lib.train(cfg)
+    restored_cfg, state = eval_lib.restore_run(str(tmp_path))
+    result = eval_lib.evaluate(restored_cfg, state.params, int(state.step), "test")
+    out = tmp_path / "eval_test_3"
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved["psnr"] == pytest.approx(result["psnr"]) and len(saved["images"]) == 2
+    assert saved["ssim"] == pytest.approx(np.mean([r["ssim"] for r in saved["images"]]))
+    for name in ("rgb_000.png", "depth_001.png", "acc_001.png"):
+        assert (out / name).is_file()
