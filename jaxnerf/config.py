@@ -44,7 +44,7 @@ class Config:
     """All options of a run. Defaults are the paper's Blender setup."""
 
     # Data.
-    dataset: str = _field("blender", "Dataset format: 'blender' (nerf_synthetic layout).")
+    dataset: str = _field("blender", "Dataset format: 'blender' (nerf_synthetic) or 'llff'.")
     data_dir: str = _field(
         "", "Scene folder. Empty: the built-in procedural scene and demo preset."
     )
@@ -54,6 +54,9 @@ class Config:
     near: float = _field(2.0, "Near bound of the samples along each ray.")
     far: float = _field(6.0, "Far bound of the samples along each ray.")
     pixel_centers: bool = _field(False, "Cast rays through pixel centres (paper code: corners).")
+    ndc: bool = _field(True, "LLFF: sample in normalized device coordinates (near 0, far 1).")
+    llff_hold: int = _field(8, "LLFF: every N-th image is held out for test.")
+    spherify: bool = _field(False, "LLFF: recentre a 360-degree capture (turns NDC off).")
     # Sampling.
     batch_size: int = _field(4096, "Rays per training step, drawn from all training images.")
     num_coarse_samples: int = _field(64, "Stratified samples per ray for the coarse network.")
@@ -115,12 +118,13 @@ class Config:
             "lr_warmup_steps",
             "eval_max_images",
             "seed",
+            "llff_hold",
         ]
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name} must be >= 0, got {getattr(self, name)}.")
-        if self.dataset not in ("blender",):
-            raise ConfigError(f"--dataset must be 'blender', got {self.dataset!r}.")
+        if self.dataset not in ("blender", "llff"):
+            raise ConfigError(f"--dataset must be 'blender' or 'llff', got {self.dataset!r}.")
         if not 0 <= self.near < self.far:
             raise ConfigError(f"Need 0 <= --near < --far, got near={self.near}, far={self.far}.")
         if self.lindisp and self.near <= 0:
@@ -138,6 +142,11 @@ class Config:
         if self.density_noise < 0:
             raise ConfigError(f"--density_noise must be >= 0, got {self.density_noise}.")
         return self
+
+    @property
+    def use_ndc(self) -> bool:
+        """Whether rays are warped to NDC: forward-facing LLFF scenes only."""
+        return self.dataset == "llff" and self.ndc and not self.spherify
 
     def for_compile(self) -> Config:
         """This config with the run-management fields at their defaults.
@@ -179,7 +188,7 @@ class Config:
 DEMO_PRESET: dict[str, Any] = {
     "batch_size": 1024,
     "num_coarse_samples": 32,
-    "num_fine_samples": 64,
+    "num_fine_samples": 32,
     "net_depth": 4,
     "net_width": 128,
     "skip_layer": 2,
@@ -187,9 +196,9 @@ DEMO_PRESET: dict[str, Any] = {
     "lr_init": 2e-3,
     "lr_final": 1e-4,
     "lr_warmup_steps": 50,
-    "max_steps": 1500,
+    "max_steps": 700,
     "print_every": 100,
-    "checkpoint_every": 500,
+    "checkpoint_every": 350,
     "near": 2.0,
     "far": 6.0,
     "eval_at_end": True,

@@ -16,6 +16,7 @@ import jax
 import numpy as np
 
 from jaxnerf import rays as rays_lib
+from jaxnerf.config import Config
 from jaxnerf.errors import DataError
 
 SPLITS = ("train", "val", "test")
@@ -35,6 +36,7 @@ class SceneSplit:
     camera_to_worlds: np.ndarray
     focal: float
     names: tuple[str, ...]
+    bounds: np.ndarray | None = None  # [num_images, 2] near/far depths (LLFF only).
 
     @property
     def height(self) -> int:
@@ -160,7 +162,169 @@ def load_blender(
     return SceneSplit(rgb.astype(np.float32), np.stack(poses), float(focal), tuple(names))
 
 
-def split_rays(split: SceneSplit, pixel_centers: bool = False) -> tuple[rays_lib.Rays, np.ndarray]:
+def _normalize(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def look_frame(backward: np.ndarray, up: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """[4, 4] camera-to-world with +z along `backward`, +y near `up`, at `position`."""
+    z = _normalize(backward)
+    x = _normalize(np.cross(up, z))
+    y = np.cross(z, x)
+    pose = np.eye(4)
+    pose[:3, :4] = np.stack([x, y, z, position], axis=1)
+    return pose
+
+
+def average_pose(poses: np.ndarray) -> np.ndarray:
+    """[N, 4, 4] -> [4, 4]: mean position, mean backward axis, mean up axis."""
+    return look_frame(poses[:, :3, 2].sum(0), poses[:, :3, 1].sum(0), poses[:, :3, 3].mean(0))
+
+
+def recenter_poses(poses: np.ndarray) -> np.ndarray:
+    """Expresses [N, 4, 4] poses in the frame of their average pose (which becomes I)."""
+    return np.linalg.inv(average_pose(poses)) @ poses
+
+
+def spherify_poses(poses: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Recentres a 360-degree capture on the point nearest all optical axes.
+
+    The new frame's z axis points from that point to the mean camera position; the
+    poses and bounds are scaled so the cameras lie at RMS distance 1.
+    poses: [N, 4, 4]; bounds: [N, 2]. Returns the new poses and bounds.
+    """
+    axes = poses[:, :3, 2]
+    positions = poses[:, :3, 3]
+    # Least squares for the point minimising the summed squared distance to the axes.
+    projectors = np.eye(3) - axes[:, :, None] * axes[:, None, :]
+    center = np.linalg.solve(projectors.sum(0), (projectors @ positions[:, :, None]).sum(0))[:, 0]
+    up = _normalize((positions - center).mean(0))
+    side = _normalize(np.cross([0.1, 0.2, 0.3], up))
+    frame = np.eye(4)
+    frame[:3, :4] = np.stack([side, np.cross(up, side), up, center], axis=1)
+    poses = np.linalg.inv(frame) @ poses
+    scale = 1.0 / np.sqrt(np.mean(np.sum(poses[:, :3, 3] ** 2, -1)))
+    poses[:, :3, 3] *= scale
+    return poses, bounds * scale
+
+
+def _image_files(folder: pathlib.Path) -> list[pathlib.Path]:
+    suffixes = {".png", ".jpg", ".jpeg"}
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in suffixes)
+
+
+def load_llff(
+    data_dir: str | os.PathLike,
+    split: str,
+    factor: int = 8,
+    hold_every: int = 8,
+    spherify: bool = False,
+    bd_factor: float = 0.75,
+) -> SceneSplit:
+    """Reads one split of a forward-facing LLFF capture (poses_bounds.npy + images).
+
+    As in the paper's code: the pose axes are reordered from LLFF's [down, right,
+    backwards] to OpenGL's [right, up, backwards]; the scene is scaled so the
+    nearest bound sits at 1 / bd_factor; poses are recentred on their average (or
+    spherified); every hold_every-th image is the test split (val is the same).
+
+    factor: images come from images_{factor}/, or from images/ downsampled by
+      area averaging when that folder is absent.
+    """
+    root = pathlib.Path(data_dir)
+    if not root.is_dir():
+        raise DataError(f"Data folder {root} does not exist or is not a folder; check --data_dir.")
+    poses_path = root / "poses_bounds.npy"
+    if not poses_path.is_file():
+        raise DataError(f"Missing {poses_path}: an LLFF scene holds poses_bounds.npy and images.")
+    try:
+        raw = np.load(poses_path)
+    except Exception as e:  # numpy raises ValueError, EOFError, OSError, ...
+        raise DataError(f"Cannot read {poses_path} ({e}); is it truncated?") from None
+    if raw.ndim != 2 or raw.shape[1] != 17 or not np.all(np.isfinite(raw)):
+        raise DataError(
+            f"{poses_path} has shape {raw.shape}; expected [num_images, 17] finite values "
+            "(a 3x5 pose-and-intrinsics matrix and near/far bounds per image)."
+        )
+    folder = root / f"images_{factor}"
+    downsample_by = 1
+    if not folder.is_dir():
+        folder, downsample_by = root / "images", factor
+        if not folder.is_dir():
+            raise DataError(f"Neither {root}/images_{factor} nor {folder} exists; check --factor.")
+    files = _image_files(folder)
+    if len(files) != raw.shape[0]:
+        raise DataError(
+            f"{folder} holds {len(files)} images but {poses_path} has {raw.shape[0]} poses; "
+            "they must match one to one (sorted by file name)."
+        )
+    images = []
+    for path in files:
+        rgba = _read_rgba(path)
+        if images and rgba.shape[:2] != images[0].shape[:2]:
+            raise DataError(f"{path} is {rgba.shape[1]}x{rgba.shape[0]}; all images must match.")
+        images.append(rgba[..., :3])
+    images = np.stack(images)
+    if images.shape[1] % downsample_by or images.shape[2] % downsample_by:
+        raise DataError(f"--factor={factor} does not divide the size of the images in {folder}.")
+    images = downsample(images, downsample_by)
+
+    matrices = raw[:, :15].reshape(-1, 3, 5)
+    full_height, full_width, full_focal = matrices[0, :, 4]
+    focal = float(full_focal * images.shape[2] / full_width)
+    # LLFF columns are [down, right, backwards]; OpenGL wants [right, up, backwards].
+    rotation = np.stack([matrices[:, :, 1], -matrices[:, :, 0], matrices[:, :, 2]], axis=-1)
+    poses = np.tile(np.eye(4), (len(raw), 1, 1))
+    poses[:, :3, :3] = rotation
+    poses[:, :3, 3] = matrices[:, :, 3]
+    bounds = raw[:, 15:17].copy()
+    scale = 1.0 / (bounds.min() * bd_factor)
+    poses[:, :3, 3] *= scale
+    bounds *= scale
+    if spherify:
+        poses, bounds = spherify_poses(poses, bounds)
+    else:
+        poses = recenter_poses(poses)
+
+    test_index = np.arange(len(raw))[::hold_every] if hold_every > 0 else np.array([], int)
+    if split == "train":
+        index = np.setdiff1d(np.arange(len(raw)), test_index)
+    elif split in ("test", "val"):
+        index = test_index
+    else:
+        raise DataError(f"Unknown split {split!r}; use one of {SPLITS}.")
+    if len(index) == 0:
+        raise DataError(f"The {split} split of {root} is empty; check --llff_hold.")
+    return SceneSplit(
+        images[index].astype(np.float32),
+        poses[index].astype(np.float32),
+        focal,
+        tuple(str(files[i]) for i in index),
+        bounds[index].astype(np.float32),
+    )
+
+
+def load_split(config: Config, split: str) -> SceneSplit:
+    """The split of the scene that config names, read by its dataset's reader."""
+    if config.dataset == "llff":
+        return load_llff(config.data_dir, split, config.factor, config.llff_hold, config.spherify)
+    return load_blender(config.data_dir, split, config.factor, config.white_background)
+
+
+def camera_rays(
+    height: int, width: int, focal: float, pose: np.ndarray, config: Config
+) -> rays_lib.Rays:
+    """Rays of one camera as the model sees them (in NDC for forward-facing scenes).
+
+    pose: [3, 4] or [4, 4] camera-to-world. Returns Rays with leading shape [H, W].
+    """
+    rays = rays_lib.generate_rays(height, width, focal, pose, config.pixel_centers)
+    if config.use_ndc:
+        rays = rays_lib.ndc_rays(rays, height, width, focal)
+    return rays
+
+
+def split_rays(split: SceneSplit, config: Config) -> tuple[rays_lib.Rays, np.ndarray]:
     """All rays of a split and their pixel colours, flattened.
 
     Returns: (Rays with leading shape [num_images * height * width], pixels
@@ -168,7 +332,7 @@ def split_rays(split: SceneSplit, pixel_centers: bool = False) -> tuple[rays_lib
     """
 
     def one(pose):
-        return rays_lib.generate_rays(split.height, split.width, split.focal, pose, pixel_centers)
+        return camera_rays(split.height, split.width, split.focal, pose, config)
 
     rays = jax.jit(jax.vmap(one))(split.camera_to_worlds)
     rays = jax.tree.map(lambda x: np.asarray(x).reshape(-1, 3), rays)

@@ -19,7 +19,6 @@ import numpy as np
 from absl import app, flags
 
 from jaxnerf import checkpoints, datasets, metrics, model, training
-from jaxnerf import rays as rays_lib
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
 
@@ -47,9 +46,7 @@ def evaluate(
     max_images: evaluate only the first max_images images (0: all).
     out_root: where eval_<split>_<step> goes (default: the run's train_dir).
     """
-    split = datasets.load_blender(
-        config.data_dir, split_name, config.factor, config.white_background
-    )
+    split = datasets.load_split(config, split_name)
     count = len(split.names) if max_images <= 0 else min(max_images, len(split.names))
     out_dir = pathlib.Path(out_root or config.train_dir) / f"eval_{split_name}_{step}"
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -57,9 +54,10 @@ def evaluate(
     rows = []
     start = time.perf_counter()
     for i in range(count):
-        rays = rays_lib.generate_rays(
-            split.height, split.width, split.focal, split.camera_to_worlds[i], config.pixel_centers
+        rays = datasets.camera_rays(
+            split.height, split.width, split.focal, split.camera_to_worlds[i], config
         )
+
         rendered = model.render_image(params, rays, config, chunk)
         truth = split.images[i]
         row = {

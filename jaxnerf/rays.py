@@ -68,3 +68,32 @@ def generate_rays(
 def unit_vectors(vectors: jnp.ndarray) -> jnp.ndarray:
     """[..., 3] -> [..., 3], each vector scaled to length 1."""
     return vectors / jnp.linalg.norm(vectors, axis=-1, keepdims=True)
+
+
+def ndc_rays(rays: Rays, height: int, width: int, focal: float, near: float = 1.0) -> Rays:
+    """Warps rays of a forward-facing camera into normalized device coordinates.
+
+    The paper's NDC (its appendix C): origins are first moved along each ray to the
+    plane z = -near, then the frustum in front of the camera is mapped onto
+    [-1, 1]^3, so that the world's z in (-near, -inf) becomes NDC z in (-1, 1) and
+    sampling t in [0, 1] in NDC is linear in disparity. The camera looks down -z of
+    the (recentred) world; view directions stay the world ones.
+
+    rays: Rays with leading shape [...], in the recentred world frame.
+    height, width, focal: the camera's intrinsics, in pixels.
+    near: depth of the near plane in world units.
+    Returns: Rays whose origins and directions are in NDC (t = 0 at the near plane,
+      t = 1 at infinity); viewdirs unchanged.
+    """
+    origins, directions = rays.origins, rays.directions
+    t = -(near + origins[..., 2]) / directions[..., 2]
+    origins = origins + t[..., None] * directions
+    ox, oy, oz = origins[..., 0], origins[..., 1], origins[..., 2]
+    dx, dy, dz = directions[..., 0], directions[..., 1], directions[..., 2]
+    scale_x = -2.0 * focal / width
+    scale_y = -2.0 * focal / height
+    ndc_origins = jnp.stack([scale_x * ox / oz, scale_y * oy / oz, 1.0 + 2.0 * near / oz], -1)
+    ndc_directions = jnp.stack(
+        [scale_x * (dx / dz - ox / oz), scale_y * (dy / dz - oy / oz), -2.0 * near / oz], -1
+    )
+    return Rays(ndc_origins, ndc_directions, rays.viewdirs)

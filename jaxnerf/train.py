@@ -93,8 +93,8 @@ def train(config: Config, until_step: int | None = None) -> training.TrainState:
         check_resume_config(config, config_path)
     config.save(config_path)
 
-    split = datasets.load_blender(config.data_dir, "train", config.factor, config.white_background)
-    rays, pixels = datasets.split_rays(split, config.pixel_centers)
+    split = datasets.load_split(config, "train")
+    rays, pixels = datasets.split_rays(split, config)
     all_rays, all_pixels = training.device_rays(rays, pixels)
     print(
         f"Training on {len(split.names)} images of {split.width}x{split.height} "

@@ -55,3 +55,8 @@ def tiny_config() -> Config:
         lr_final=5e-4,
         chunk=96,
     )
+
+
+@pytest.fixture(scope="session")
+def fern_dir() -> pathlib.Path:
+    return _scene_dir("nerf_llff_data/fern")

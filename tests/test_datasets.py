@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from jaxnerf import datasets, scene
+from jaxnerf.config import Config
 from jaxnerf.errors import DataError
 
 LEGO_FOCAL = 0.5 * 200 / math.tan(0.5 * 0.6911112070083618)
@@ -41,7 +42,7 @@ def test_split_rays_match_image_layout():
         focal=2.0,
         names=("a", "b"),
     )
-    rays, pixels = datasets.split_rays(split)
+    rays, pixels = datasets.split_rays(split, Config())
     assert rays.origins.shape == (24, 3)
     np.testing.assert_array_equal(pixels[13], split.images[1, 0, 1])
 

@@ -1,6 +1,7 @@
 import dataclasses
 import json
 
+import imageio.v3 as iio
 import jax
 import numpy as np
 import pytest
@@ -28,8 +29,8 @@ def _leaves_equal(a, b):
 
 
 def test_train_steps_lower_the_loss(scene_config):
-    split = datasets.load_blender(scene_config.data_dir, "train")
-    all_rays, all_pixels = training.device_rays(*datasets.split_rays(split))
+    split = datasets.load_split(scene_config, "train")
+    all_rays, all_pixels = training.device_rays(*datasets.split_rays(split, scene_config))
     cfg = scene_config.for_compile()
     state = training.init_state(cfg)
     losses = []
@@ -109,4 +110,17 @@ def test_evaluate_writes_images_and_metrics(scene_config, tmp_path):
     assert saved["psnr"] == pytest.approx(result["psnr"]) and len(saved["images"]) == 2
     assert saved["ssim"] == pytest.approx(np.mean([r["ssim"] for r in saved["images"]]))
     for name in ("rgb_000.png", "depth_001.png", "acc_001.png"):
+        assert (out / name).is_file()
+
+
+def test_render_path_writes_frames_and_gif(scene_config, tmp_path):
+    from jaxnerf import render
+
+    cfg = dataclasses.replace(scene_config, max_steps=2, train_dir=str(tmp_path))
+    state = train_lib.train(cfg)
+    out = render.render_path(cfg, state.params, 2, num_frames=2)
+    assert out.name == "render_orbit_2"
+    frames = iio.imread(out / "rgb.gif")
+    assert frames.shape[:3] == (2, 16, 16)
+    for name in ("rgb_000.png", "depth_001.png", "acc_001.png", "depth.gif"):
         assert (out / name).is_file()

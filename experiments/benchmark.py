@@ -1,0 +1,235 @@
+"""Speed of the train step and the renderer against this machine's matmul peak.
+
+    python -m experiments.benchmark [--presets=blender_paper,blender_cpu]
+        [--batch_size=1024] [--steps=5] [--memory_batch_sizes=1024,4096]
+
+In one process and one run: the dense fp32 (and bf16) matmul peak measured with
+jax; for each preset the jitted train step (compile time, median seconds per step
+after warm-up, rays/s, XLA's FLOP count of the compiled step, achieved GFLOP/s and
+its fraction of the peak); rendering a 200x200 image the same way; and the train
+step's memory (XLA's buffer assignment, and the peak resident set of a child
+process that runs it) at each memory batch size. Prints a table and writes
+benchmark.json. Ratios are what to compare: this machine is shared and noisy, so
+quote medians measured in the same run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import platform
+import resource
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import app, flags
+
+from jaxnerf import config as config_lib
+from jaxnerf import model, rays, training
+
+EXPERIMENTS = pathlib.Path(__file__).resolve().parent
+
+flags.DEFINE_list("presets", ["blender_paper", "blender_cpu"], "Presets in experiments/.")
+flags.DEFINE_integer("batch_size", 1024, "Rays per train step for the timing.")
+flags.DEFINE_integer("steps", 5, "Timed train steps per preset (after one warm-up).")
+flags.DEFINE_integer("render_size", 200, "Rendered image side, in pixels.")
+flags.DEFINE_integer("render_repeats", 3, "Timed renders per preset.")
+flags.DEFINE_list("memory_batch_sizes", ["1024", "4096"], "Batch sizes for the memory check.")
+flags.DEFINE_string("memory_preset", "blender_paper", "Preset for the memory check.")
+flags.DEFINE_bool("child_rss", True, "Measure peak RSS in a child process per batch size.")
+flags.DEFINE_string("out", "benchmark.json", "Where to write the figures.")
+flags.DEFINE_string("_memory_child", "", "Internal: run one memory probe 'preset:batch'.")
+
+
+def _median_seconds(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def matmul_peak(dtype, size: int = 2048, repeats: int = 10) -> float:
+    """Median GFLOP/s of a square matmul (the machine's dense peak as jax sees it)."""
+    a = jnp.asarray(np.random.default_rng(0).random((size, size)), dtype)
+    b = jnp.asarray(np.random.default_rng(1).random((size, size)), dtype)
+    matmul = jax.jit(lambda x, y: jnp.dot(x, y, preferred_element_type=jnp.float32))
+    jax.block_until_ready(matmul(a, b))
+    return 2 * size**3 / _median_seconds(lambda: matmul(a, b), repeats) / 1e9
+
+
+def preset_config(name: str, batch_size: int) -> config_lib.Config:
+    values = config_lib.read_flagfile(EXPERIMENTS / f"{name}.flags")
+    return dataclasses.replace(config_lib.Config(**values), batch_size=batch_size).for_compile()
+
+
+def synthetic_rays(num_rays: int, seed: int = 0) -> rays.Rays:
+    """Rays from a sphere of radius 4 towards the origin, as in the Blender scenes."""
+    rng = np.random.default_rng(seed)
+    origins = rng.normal(size=(num_rays, 3))
+    origins = 4.0 * origins / np.linalg.norm(origins, axis=-1, keepdims=True)
+    directions = -origins / 4.0 + 0.2 * rng.normal(size=(num_rays, 3))
+    directions = directions.astype(np.float32)
+    return rays.Rays(
+        jnp.asarray(origins, jnp.float32),
+        jnp.asarray(directions),
+        rays.unit_vectors(jnp.asarray(directions)),
+    )
+
+
+def _flops(compiled) -> float:
+    analysis = compiled.cost_analysis()
+    if isinstance(analysis, list):  # Older jax returns one dict per program.
+        analysis = analysis[0]
+    return float(analysis.get("flops", float("nan")))
+
+
+def time_train_step(config: config_lib.Config, steps: int) -> dict:
+    all_rays = synthetic_rays(65536)
+    all_pixels = jnp.asarray(np.random.default_rng(2).random((65536, 3)), jnp.float32)
+    state = training.init_state(config)
+    start = time.perf_counter()
+    compiled = training.train_step.lower(state, all_rays, all_pixels, config).compile()
+    compile_seconds = time.perf_counter() - start
+    flops = _flops(compiled)
+    memory = compiled.memory_analysis()
+    holder = {"state": state}
+
+    def one_step():
+        holder["state"], stats = compiled(holder["state"], all_rays, all_pixels)
+        return stats
+
+    jax.block_until_ready(one_step())
+    seconds = _median_seconds(one_step, steps)
+    return {
+        "compile_seconds": compile_seconds,
+        "seconds_per_step": seconds,
+        "rays_per_sec": config.batch_size / seconds,
+        "gflop_per_step": flops / 1e9,
+        "gflops": flops / seconds / 1e9,
+        "temp_bytes": getattr(memory, "temp_size_in_bytes", None),
+    }
+
+
+def time_render(config: config_lib.Config, size: int, repeats: int) -> dict:
+    params = training.init_state(config).params
+    focal = 0.5 * size / np.tan(0.5 * 0.6911112070083618)
+    pose = np.array([[1, 0, 0, 0], [0, 0, -1, -4.0], [0, 1, 0, 0]], np.float32)
+    image_rays = rays.generate_rays(size, size, focal, pose)
+    chunk = config.chunk
+    chunk_rays = jax.tree.map(lambda x: x.reshape(-1, 3)[:chunk], image_rays)
+    start = time.perf_counter()
+    compiled = model._render_chunk.lower(params, chunk_rays, config).compile()
+    compile_seconds = time.perf_counter() - start
+    num_chunks = -(-size * size // chunk)
+    flops = _flops(compiled) * num_chunks
+    model.render_image(params, image_rays, config, chunk)  # Warm-up.
+    seconds = _median_seconds(
+        lambda: model.render_image(params, image_rays, config, chunk), repeats
+    )
+    return {
+        "compile_seconds": compile_seconds,
+        "seconds_per_image": seconds,
+        "rays_per_sec": size * size / seconds,
+        "gflop_per_image": flops / 1e9,
+        "gflops": flops / seconds / 1e9,
+    }
+
+
+def memory_child(spec: str) -> None:
+    """Runs two train steps and prints the process's peak RSS (for the parent)."""
+    name, batch = spec.split(":")
+    config = preset_config(name, int(batch))
+    all_rays = synthetic_rays(65536)
+    all_pixels = jnp.zeros((65536, 3), jnp.float32)
+    state = training.init_state(config)
+    for _ in range(2):
+        state, stats = training.train_step(state, all_rays, all_pixels, config)
+    jax.block_until_ready(stats)
+    print(json.dumps({"max_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
+
+
+def child_peak_rss(name: str, batch: int) -> float | None:
+    result = subprocess.run(
+        [sys.executable, "-m", "experiments.benchmark", f"--_memory_child={name}:{batch}"],
+        capture_output=True,
+        text=True,
+        cwd=EXPERIMENTS.parent,
+    )
+    for line in result.stdout.splitlines()[::-1]:
+        if line.startswith("{"):
+            return json.loads(line)["max_rss_bytes"]
+    print(result.stderr[-2000:], file=sys.stderr)
+    return None
+
+
+def main(argv: list[str]) -> None:
+    del argv
+    FLAGS = flags.FLAGS
+    if FLAGS._memory_child:
+        memory_child(FLAGS._memory_child)
+        return
+    report = {
+        "machine": {
+            "processor": platform.processor() or platform.machine(),
+            "jax": jax.__version__,
+            "devices": [str(d) for d in jax.devices()],
+        },
+        "matmul_peak_gflops": {"float32": matmul_peak(jnp.float32)},
+    }
+    try:
+        report["matmul_peak_gflops"]["bfloat16"] = matmul_peak(jnp.bfloat16)
+    except Exception as e:  # Some backends lack bf16 dots; the report says so.
+        report["matmul_peak_gflops"]["bfloat16"] = f"unsupported ({e.__class__.__name__})"
+    peak = report["matmul_peak_gflops"]["float32"]
+    print(f"fp32 matmul peak: {peak:.1f} GFLOP/s; bf16: {report['matmul_peak_gflops']['bfloat16']}")
+
+    report["train"], report["render"] = {}, {}
+    for name in FLAGS.presets:
+        config = preset_config(name, FLAGS.batch_size)
+        train = time_train_step(config, FLAGS.steps)
+        train["fraction_of_peak"] = train["gflops"] / peak
+        report["train"][name] = train
+        print(
+            f"[train {name}] batch {config.batch_size}: {train['seconds_per_step']:.3f} s/step, "
+            f"{train['rays_per_sec']:.0f} rays/s, {train['gflop_per_step']:.1f} GFLOP/step, "
+            f"{train['gflops']:.1f} GFLOP/s = {100 * train['fraction_of_peak']:.0f}% of peak "
+            f"(compile {train['compile_seconds']:.1f} s)",
+            flush=True,
+        )
+        render = time_render(config, FLAGS.render_size, FLAGS.render_repeats)
+        render["fraction_of_peak"] = render["gflops"] / peak
+        report["render"][name] = render
+        print(
+            f"[render {name}] {FLAGS.render_size}x{FLAGS.render_size}: "
+            f"{render['seconds_per_image']:.2f} s/image, {render['rays_per_sec']:.0f} rays/s, "
+            f"{render['gflops']:.1f} GFLOP/s = {100 * render['fraction_of_peak']:.0f}% of peak",
+            flush=True,
+        )
+
+    report["memory"] = {}
+    for batch in [int(b) for b in FLAGS.memory_batch_sizes]:
+        config = preset_config(FLAGS.memory_preset, batch)
+        state = training.init_state(config)
+        all_rays = synthetic_rays(batch)
+        lowered = training.train_step.lower(state, all_rays, jnp.zeros((batch, 3)), config)
+        analysis = lowered.compile().memory_analysis()
+        entry = {"xla_temp_bytes": getattr(analysis, "temp_size_in_bytes", None)}
+        if FLAGS.child_rss:
+            entry["peak_rss_bytes"] = child_peak_rss(FLAGS.memory_preset, batch)
+        report["memory"][f"{FLAGS.memory_preset}@{batch}"] = entry
+        figures = ", ".join(f"{k} {v / 2**30:.2f} GiB" for k, v in entry.items() if v)
+        print(f"[memory {FLAGS.memory_preset}] batch {batch}: {figures}", flush=True)
+
+    pathlib.Path(FLAGS.out).write_text(json.dumps(report, indent=2) + "\n")
+    print(f"Wrote {FLAGS.out}")
+
+
+if __name__ == "__main__":
+    app.run(main)

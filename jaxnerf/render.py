@@ -1,0 +1,123 @@
+"""Renders a camera path of a trained run into frames, a GIF and (with ffmpeg) an MP4.
+
+    python -m jaxnerf.render --train_dir=runs/fern [--num_frames=120] [--fps=30]
+
+Forward-facing (LLFF) scenes follow the paper's spiral; 360-degree scenes an orbit
+at the training cameras' mean elevation and distance. Writes
+train_dir/render_<path>_<step>/ with rgb_*, depth_* (colour-mapped, near to far)
+and acc_* PNGs, and rgb.gif, depth.gif (and .mp4 files when imageio's ffmpeg plugin
+is installed: pip install 'jaxnerf[video]').
+"""
+
+from __future__ import annotations
+
+import pathlib
+import time
+
+import imageio.v3 as iio
+import numpy as np
+from absl import app, flags
+
+from jaxnerf import camera_paths, datasets, model
+from jaxnerf.config import Config
+from jaxnerf.errors import ConfigError, run_main
+from jaxnerf.eval import restore_run, to_uint8
+
+# Anchors of a perceptually ordered dark-blue -> teal -> yellow colour map.
+_COLORMAP_ANCHORS = np.array(
+    [
+        [0.05, 0.03, 0.25],
+        [0.20, 0.25, 0.55],
+        [0.13, 0.50, 0.55],
+        [0.25, 0.72, 0.42],
+        [0.75, 0.85, 0.20],
+        [0.99, 0.93, 0.35],
+    ]
+)
+
+
+def colorize(values: np.ndarray) -> np.ndarray:
+    """[...] values in [0, 1] -> [..., 3] RGB by piecewise-linear interpolation."""
+    values = np.clip(values, 0.0, 1.0) * (len(_COLORMAP_ANCHORS) - 1)
+    low = np.minimum(np.floor(values).astype(int), len(_COLORMAP_ANCHORS) - 2)
+    frac = (values - low)[..., None]
+    return _COLORMAP_ANCHORS[low] * (1 - frac) + _COLORMAP_ANCHORS[low + 1] * frac
+
+
+def path_poses(
+    config: Config, split: datasets.SceneSplit, num_frames: int
+) -> tuple[str, np.ndarray]:
+    """The path's name and [num_frames, 4, 4] poses for the run's kind of scene."""
+    poses = split.camera_to_worlds.astype(np.float64)
+    if config.dataset == "llff" and not config.spherify:
+        return "spiral", camera_paths.spiral_path(poses, split.bounds, num_frames)
+    if config.dataset == "llff":
+        return "orbit", camera_paths.orbit_path(poses, num_frames, world_up=(0.0, 0.0, 1.0))
+    return "orbit", camera_paths.orbit_path(poses, num_frames)
+
+
+def render_path(
+    config: Config,
+    params: model.Params,
+    step: int,
+    num_frames: int,
+    fps: int = 30,
+    chunk: int | None = None,
+    out_root: str | pathlib.Path | None = None,
+) -> pathlib.Path:
+    """Renders the run's camera path; returns the folder with frames and videos."""
+    split = datasets.load_split(config, "train")
+    name, poses = path_poses(config, split, num_frames)
+    out_dir = pathlib.Path(out_root or config.train_dir) / f"render_{name}_{step}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # Depth is shown between the sampling bounds (NDC 0..1 for forward-facing scenes).
+    near, far = config.near, config.far
+    videos = {"rgb": [], "depth": [], "acc": []}
+    start = time.perf_counter()
+    for i, pose in enumerate(poses):
+        rays = datasets.camera_rays(split.height, split.width, split.focal, pose, config)
+        out = model.render_image(params, rays, config, chunk or config.chunk)
+        depth = colorize((out["depth"] - near) / (far - near)) * out["acc"][..., None]
+        frames = {"rgb": out["rgb"], "depth": depth, "acc": out["acc"]}
+        for key, frame in frames.items():
+            image = to_uint8(frame)
+            iio.imwrite(out_dir / f"{key}_{i:03d}.png", image)
+            videos[key].append(image)
+        elapsed = time.perf_counter() - start
+        print(f"[render {name}] frame {i + 1}/{num_frames} ({elapsed / (i + 1):.1f} s/frame)")
+    for key in ("rgb", "depth"):
+        stack = np.stack(videos[key])
+        iio.imwrite(out_dir / f"{key}.gif", stack, duration=1000 / fps, loop=0)
+        try:
+            iio.imwrite(out_dir / f"{key}.mp4", stack, fps=fps, plugin="FFMPEG")
+        except Exception:  # No ffmpeg plugin: the GIF and PNG frames are still there.
+            pass
+    print(f"[render {name}] wrote {num_frames} frames and GIFs to {out_dir}")
+    return out_dir
+
+
+def define_flags() -> None:
+    flags.DEFINE_string("train_dir", None, "Run folder written by jaxnerf.train.")
+    flags.DEFINE_string("data_dir", "", "Scene folder (default: the one the run trained on).")
+    flags.DEFINE_integer("num_frames", 120, "Frames on the path.")
+    flags.DEFINE_integer("fps", 30, "Frames per second of the videos.")
+    flags.DEFINE_integer("chunk", 0, "Rays per rendering chunk (0: the run's config).")
+    flags.mark_flag_as_required("train_dir")
+
+
+def main(argv: list[str]) -> None:
+    if len(argv) > 1:
+        raise ConfigError(f"Unexpected arguments {argv[1:]}; flags look like --name=value.")
+    from jaxnerf.train import quiet_library_logs
+
+    quiet_library_logs()
+    FLAGS = flags.FLAGS
+    if FLAGS.num_frames <= 0 or FLAGS.fps <= 0 or FLAGS.chunk < 0:
+        raise ConfigError("--num_frames and --fps must be positive, --chunk >= 0.")
+    config, state = restore_run(FLAGS.train_dir, FLAGS.data_dir)
+    render_path(config, state.params, int(state.step), FLAGS.num_frames, FLAGS.fps, FLAGS.chunk)
+
+
+if __name__ == "__main__":
+    define_flags()
+    app.run(lambda argv: run_main(main, argv))

@@ -1,0 +1,159 @@
+import dataclasses
+import shutil
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnerf import camera_paths, datasets, rays
+from jaxnerf.errors import DataError
+
+FERN_FOCAL = 3260.52633288 / 8
+
+
+def _ray(origin, direction):
+    o = jnp.asarray([origin], jnp.float32)
+    d = jnp.asarray([direction], jnp.float32)
+    return rays.Rays(o, d, rays.unit_vectors(d))
+
+
+def test_ndc_centre_ray_is_the_z_axis_from_minus_one_to_one():
+    ndc = rays.ndc_rays(_ray([0, 0, 0], [0, 0, -1]), 40, 60, 50.0)
+    np.testing.assert_allclose(ndc.origins[0], [0, 0, -1], atol=1e-6)
+    np.testing.assert_allclose(ndc.directions[0], [0, 0, 2], atol=1e-6)  # t = 1 is z = +1.
+    np.testing.assert_allclose(ndc.viewdirs[0], [0, 0, -1])
+
+
+def test_ndc_maps_a_known_point_to_its_closed_form():
+    height, width, focal, near = 40, 60, 50.0, 1.0
+    origin = np.array([0.3, -0.2, 0.5])
+    point = np.array([1.0, 0.7, -6.0])
+    ndc = rays.ndc_rays(_ray(origin, (point - origin) / 2.0), height, width, focal, near)
+    expected = np.array(
+        [
+            -2 * focal / width * point[0] / point[2],
+            -2 * focal / height * point[1] / point[2],
+            1 + 2 * near / point[2],
+        ]
+    )
+    o, d = np.asarray(ndc.origins[0]), np.asarray(ndc.directions[0])
+    t = (expected[2] - o[2]) / d[2]
+    np.testing.assert_allclose(o + t * d, expected, atol=1e-5)
+    assert 0 < t < 1
+    # The origin moved to the near plane: NDC z = -1 there.
+    assert o[2] == pytest.approx(-1.0, abs=1e-6)
+
+
+def test_fern_reader(fern_dir):
+    train = datasets.load_llff(fern_dir, "train", factor=8)
+    test = datasets.load_llff(fern_dir, "test", factor=8)
+    assert train.images.shape == (17, 378, 504, 3) and test.images.shape == (3, 378, 504, 3)
+    assert [n.rsplit("/", 1)[-1] for n in test.names] == [
+        "image000.png",
+        "image008.png",
+        "image016.png",
+    ]
+    assert train.focal == pytest.approx(FERN_FOCAL, rel=1e-6)
+    poses = np.concatenate([train.camera_to_worlds, test.camera_to_worlds]).astype(np.float64)
+    rotations = poses[:, :3, :3]
+    gram = rotations @ rotations.transpose(0, 2, 1)
+    np.testing.assert_allclose(gram, np.broadcast_to(np.eye(3), gram.shape), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(rotations), 1.0, atol=1e-5)
+    np.testing.assert_allclose(datasets.average_pose(poses), np.eye(4), atol=1e-5)
+    bounds = np.concatenate([train.bounds, test.bounds])
+    assert bounds.min() == pytest.approx(1 / 0.75, rel=1e-5)
+    # Forward-facing: every camera looks roughly down the average -z.
+    assert np.all(poses[:, 2, 2] > 0.9)
+
+
+def test_fern_mismatched_count_and_bad_poses(fern_dir, tmp_path):
+    scene = tmp_path / "fern"
+    shutil.copytree(fern_dir, scene)
+    (scene / "images_8" / "image019.png").unlink()
+    with pytest.raises(DataError, match="19 images but .* 20 poses"):
+        datasets.load_llff(scene, "train", factor=8)
+    poses = scene / "poses_bounds.npy"
+    data = poses.read_bytes()
+    poses.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DataError, match="poses_bounds.npy"):
+        datasets.load_llff(scene, "train", factor=8)
+    poses.write_bytes(data)
+    with pytest.raises(DataError, match="images_4"):
+        datasets.load_llff(scene, "train", factor=4)
+    np.save(poses, np.zeros((20, 15)))
+    with pytest.raises(DataError, match=r"shape \(20, 15\)"):
+        datasets.load_llff(scene, "train", factor=8)
+
+
+def _assert_rotations(poses):
+    rotations = poses[:, :3, :3]
+    gram = rotations @ rotations.transpose(0, 2, 1)
+    np.testing.assert_allclose(gram, np.broadcast_to(np.eye(3), gram.shape), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.det(rotations), 1.0, atol=1e-6)
+
+
+def test_spiral_path(fern_dir):
+    train = datasets.load_llff(fern_dir, "train", factor=8)
+    poses = train.camera_to_worlds.astype(np.float64)
+    path = camera_paths.spiral_path(poses, train.bounds, num_frames=30)
+    assert path.shape == (30, 4, 4)
+    _assert_rotations(path)
+    # The spiral stays within the spread of the captured cameras, facing forward.
+    centre = datasets.average_pose(poses)[:3, 3]
+    spread = np.abs(poses[:, :3, 3] - centre).max(0)
+    assert np.all(np.abs(path[:, :3, 3] - centre) <= spread + 1e-6)
+    assert np.all(path[:, 2, 2] > 0.9)
+
+
+def test_orbit_path_has_constant_elevation_and_distance():
+    poses = camera_paths.orbit_path(
+        np.stack([datasets.look_frame(np.array([3.0, 1, 2]), np.array([0, 0, 1.0]), [3, 1, 2])]),
+        num_frames=12,
+    )
+    assert poses.shape == (12, 4, 4)
+    _assert_rotations(poses)
+    positions = poses[:, :3, 3]
+    np.testing.assert_allclose(np.linalg.norm(positions, axis=-1), np.sqrt(14), rtol=1e-6)
+    np.testing.assert_allclose(positions[:, 2], 2.0, atol=1e-6)
+    # Each camera looks at the origin: its -z axis points back to it.
+    np.testing.assert_allclose(poses[:, :3, 2], positions / np.sqrt(14), atol=1e-6)
+    azimuths = np.unwrap(np.arctan2(positions[:, 1], positions[:, 0]))
+    np.testing.assert_allclose(np.abs(np.diff(azimuths)), 2 * np.pi / 12, atol=1e-6)
+
+
+def test_spherify_centres_cameras_on_unit_sphere(fern_dir):
+    splits = [datasets.load_llff(fern_dir, s, factor=8, spherify=True) for s in ("train", "test")]
+    poses = np.concatenate([s.camera_to_worlds for s in splits])
+    radii = np.linalg.norm(poses[:, :3, 3], axis=-1)
+    assert np.sqrt(np.mean(radii**2)) == pytest.approx(1.0, rel=1e-4)
+    _assert_rotations(poses.astype(np.float64))
+
+
+def test_llff_config_uses_ndc():
+    from jaxnerf.config import Config
+
+    assert Config(dataset="llff").use_ndc
+    assert not Config(dataset="llff", spherify=True).use_ndc
+    assert not dataclasses.replace(Config(), ndc=True).use_ndc  # Blender: never.
+
+
+def test_llff_trains_and_renders_a_spiral(fern_dir, tiny_config, tmp_path):
+    from jaxnerf import render
+    from jaxnerf import train as train_lib
+
+    cfg = dataclasses.replace(
+        tiny_config,
+        dataset="llff",
+        data_dir=str(fern_dir),
+        factor=8,
+        near=0.0,
+        far=1.0,
+        white_background=False,
+        max_steps=2,
+        chunk=8192,
+        train_dir=str(tmp_path),
+    )
+    state = train_lib.train(cfg)
+    out = render.render_path(cfg, state.params, 2, num_frames=2)
+    assert out.name == "render_spiral_2"
+    assert (out / "rgb.gif").is_file() and (out / "depth_001.png").is_file()
