@@ -1,0 +1,528 @@
+"""experiments/sweep.py: parsing the grid, naming runs, results, and a tiny sweep end to end.
+
+The end-to-end tests start real train and eval processes, whose JAX start and compiles
+take seconds each, so they share one module-scoped sweep of two runs and work on copies.
+"""
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import re
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from experiments import sweep
+from jaxnerf import config as config_lib
+from jaxnerf import scene
+from jaxnerf.config import Config
+from jaxnerf.errors import ConfigError
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+# The network of conftest's tiny_config without fine samples, which compiles fastest;
+# 16 px images are the smallest SSIM accepts.
+TINY_BASE = """\
+--num_fine_samples=0
+--net_depth=2
+--net_width=16
+--skip_layer=0
+--net_width_viewdirs=8
+--num_coarse_samples=8
+--batch_size=64
+--max_steps=10
+--checkpoint_every=5
+--print_every=5
+--chunk=256
+--lr_init=5e-3
+--lr_final=5e-4
+"""
+TINY_GRID = ["num_freqs_xyz=0,2"]
+
+
+def _fake_scene(path: pathlib.Path) -> pathlib.Path:
+    """A folder holding only the transforms files: enough to plan a sweep, not to train."""
+    path.mkdir(parents=True)
+    for split in ("train", "test"):
+        (path / f"transforms_{split}.json").write_text(json.dumps({"frames": []}))
+    return path
+
+
+@pytest.fixture
+def fake_scene(tmp_path) -> pathlib.Path:
+    return _fake_scene(tmp_path / "lego")
+
+
+def _sweep_cli(*args: str, cache_dir: pathlib.Path | None = None) -> subprocess.CompletedProcess:
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    if cache_dir:
+        # One compilation cache for the sweeps of a test and their copies (the default,
+        # <sweep_dir>/jax_cache, misses in a copy), caching every compile however quick.
+        env.update(
+            JAX_COMPILATION_CACHE_DIR=str(cache_dir),
+            JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        )
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.sweep", *args],
+        capture_output=True,
+        text=True,
+        cwd=REPO_ROOT,
+        env=env,
+        timeout=300,
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# Parsing.
+
+
+def test_grid_values_are_parsed_by_field_type():
+    axes = sweep.parse_grid(
+        ["num_freqs_xyz=0,4,10", "use_viewdirs=true,0", "lr_init=1e-3,5e-4", "dataset=blender"]
+    )
+    assert [axis.name for axis in axes] == ["num_freqs_xyz", "use_viewdirs", "lr_init", "dataset"]
+    values = [[v for p in axis.points for _, v in p.overrides] for axis in axes]
+    assert values == [[0, 4, 10], [True, False], [1e-3, 5e-4], ["blender"]]
+    assert [type(v[0]) for v in values] == [int, bool, float, str]
+    assert [p.label for p in axes[1].points] == ["true", "false"]
+    assert [p.name_part for p in axes[2].points] == ["lr_init=0.001", "lr_init=0.0005"]
+    assert [axis.numeric for axis in axes] == [True, False, True, False]
+
+
+@pytest.mark.parametrize(
+    "spec, fragments",
+    [
+        ("num_freqz_xyz=0,4", ["unknown config field", "did you mean num_freqs_xyz?"]),
+        ("num_freqs_xyz=0,a", ["'a' is not an integer"]),
+        ("num_freqs_xyz=4.5", ["'4.5' is not an integer"]),
+        ("use_viewdirs=yes", ["'yes' is not a bool", "true, false, 1 or 0"]),
+        ("lr_init=fast", ["'fast' is not a number"]),
+        ("lr_init=inf", ["lr_init must be finite"]),
+        ("num_freqs_xyz", ["expected name=value1,value2"]),
+        ("num_freqs_xyz=0,,4", ["empty value"]),
+        ("num_freqs_xyz=4,4", ["listed twice"]),
+        ("seed=0,1", ["seed is set by the sweep", "--seeds"]),
+        ("train_dir=a,b", ["--sweep_dir"]),
+        ("eval_max_images=1,2", ["--eval_max_images"]),
+    ],
+)
+def test_bad_grid_flags_raise_errors_naming_the_flag(spec, fragments):
+    with pytest.raises(ConfigError) as info:
+        sweep.parse_grid([spec])
+    assert str(info.value).startswith(f"--grid={spec}: ")
+    for fragment in fragments:
+        assert fragment in str(info.value)
+
+
+def test_a_field_is_swept_by_one_grid_flag():
+    with pytest.raises(ConfigError, match="swept by an earlier --grid"):
+        sweep.parse_grid(["num_freqs_xyz=0", "num_freqs_xyz=4"])
+
+
+def test_sets_and_seeds_parse_and_name_the_flag_on_errors():
+    assert sweep.parse_sets(["max_steps=300", "white_background=0"]) == {
+        "max_steps": 300,
+        "white_background": False,
+    }
+    assert sweep.parse_seeds("0,1, 2") == [0, 1, 2]
+    assert sweep.parse_seeds("") is None
+    for spec in ["max_steps", "max_steps=3.5", "seed=1", "nosuch=1"]:
+        with pytest.raises(ConfigError, match=re.escape(f"--set={spec}: ")):
+            sweep.parse_sets([spec])
+    with pytest.raises(ConfigError, match="earlier --set"):
+        sweep.parse_sets(["max_steps=1", "max_steps=2"])
+    for text in ["0,a", "1,1", "-1"]:
+        with pytest.raises(ConfigError, match=re.escape(f"--seeds={text}: ")):
+            sweep.parse_seeds(text)
+
+
+def test_variants_are_one_axis_of_named_overrides():
+    axis = sweep.parse_variants(
+        ["complete:", "no_h:num_fine_samples=0,num_coarse_samples=128", "use_viewdirs=false"], []
+    )
+    assert axis.name == "variant" and not axis.numeric
+    assert [p.label for p in axis.points] == ["complete", "no_h", "use_viewdirs=false"]
+    assert [p.name_part for p in axis.points] == [
+        "variant=complete",
+        "variant=no_h",
+        "use_viewdirs=false",
+    ]
+    assert axis.points[0].overrides == ()
+    assert axis.points[1].overrides == (("num_fine_samples", 0), ("num_coarse_samples", 128))
+    grid = sweep.parse_grid(["num_fine_samples=0,64"])
+    bad = [
+        (["num_fine_samples=0"], grid, "also swept by --grid"),
+        (["a:", "a:max_steps=1"], [], "used twice"),
+        (["a:", "b:"], [], "same overrides"),
+        (["a b:max_steps=1"], [], "a label holds"),
+        (["x:max_steps=1,max_steps=2"], [], "set twice"),
+        (["x:use_viewdirs=maybe"], [], "--variant=x:use_viewdirs=maybe: 'maybe' is not a bool"),
+    ]
+    for specs, axes, fragment in bad:
+        with pytest.raises(ConfigError, match=re.escape(fragment)):
+            sweep.parse_variants(specs, axes)
+
+
+# ---------------------------------------------------------------------------------------
+# Planning: validation and names.
+
+
+def test_every_config_is_validated_before_anything_is_written(tmp_path, fake_scene):
+    with pytest.raises(ConfigError) as info:
+        sweep.prepare(tmp_path / "s", grid=["num_coarse_samples=32,2"], data_dir=str(fake_scene))
+    message = str(info.value)
+    assert message.startswith("Run num_coarse_samples=2,seed=0: ")
+    assert "--num_fine_samples > 0 needs --num_coarse_samples >= 3" in message
+    assert not (tmp_path / "s").exists()
+    with pytest.raises(ConfigError, match="--set=num_freqs_xyz=...: num_freqs_xyz is also swept"):
+        sweep.prepare(
+            tmp_path / "s",
+            grid=["num_freqs_xyz=0,4"],
+            sets=["num_freqs_xyz=10"],
+            data_dir=str(fake_scene),
+        )
+    with pytest.raises(ConfigError, match="--base=nowhere.flags: no such flagfile"):
+        sweep.prepare(tmp_path / "s", base="nowhere.flags", data_dir=str(fake_scene))
+    with pytest.raises(ConfigError, match="no transforms_train.json there, which a 'blender'"):
+        sweep.prepare(tmp_path / "s", data_dir=str(tmp_path))
+    with pytest.raises(ConfigError, match="nowhere: no such folder"):
+        sweep.prepare(tmp_path / "s", data_dir=str(tmp_path / "nowhere"))
+    with pytest.raises(ConfigError, match="--sweep_dir is required"):
+        sweep.prepare("", data_dir=str(fake_scene))
+
+
+def test_run_names_are_readable_stable_and_distinct(tmp_path):
+    lego = _fake_scene(tmp_path / "here" / "lego")
+    grid = ["num_freqs_xyz=0,4", "use_viewdirs=true,false"]
+
+    def plan(sets=("max_steps=300",), data_dir=lego, sweep_dir=tmp_path / "s"):
+        return sweep.prepare(sweep_dir, grid=grid, sets=sets, seeds="0,1", data_dir=str(data_dir))
+
+    runs = plan().runs
+    names = [run.name for run in runs]
+    assert len(set(names)) == len(names) == 8
+    assert re.fullmatch(r"num_freqs_xyz=0,use_viewdirs=true,seed=0__[0-9a-f]{8}", names[0])
+    assert re.fullmatch(r"num_freqs_xyz=4,use_viewdirs=false,seed=1__[0-9a-f]{8}", names[-1])
+    assert all(run.run_dir == tmp_path / "s" / run.name for run in runs)
+    # The same sweep on another machine: the data and the sweep folder elsewhere.
+    elsewhere = _fake_scene(tmp_path / "there" / "lego")
+    assert [r.name for r in plan(data_dir=elsewhere, sweep_dir=tmp_path / "t").runs] == names
+    # Logging and checkpoint intervals, and fields set to their defaults, do not change
+    # what a run is ...
+    logged = plan(sets=("max_steps=300", "print_every=7", "checkpoint_every=9", "chunk=512"))
+    assert [r.name for r in logged.runs] == names
+    assert [r.name for r in plan(sets=("max_steps=300", "lindisp=false")).runs] == names
+    # ... what is trained does, and so does the scene, though the swept values are equal.
+    for other in (plan(sets=("max_steps=301",)), plan(data_dir=_fake_scene(tmp_path / "ship"))):
+        assert [r.description for r in other.runs] == [r.description for r in runs]
+        assert not {r.name for r in other.runs} & set(names)
+    # The hash does not depend on Python's per-process hash seed.
+    code = (
+        "import json, sys; from experiments import sweep; "
+        "p = sweep.prepare(sys.argv[1], grid=json.loads(sys.argv[2]), sets=['max_steps=300'], "
+        "seeds='0,1', data_dir=sys.argv[3]); print(json.dumps([r.name for r in p.runs]))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "s"), json.dumps(grid), str(lego)],
+        capture_output=True,
+        text=True,
+        cwd=REPO_ROOT,
+        env=dict(os.environ, PYTHONHASHSEED="12345"),
+        check=True,
+    )
+    assert json.loads(result.stdout) == names
+
+
+def test_a_run_trained_with_other_values_is_reported_not_reused(tmp_path, fake_scene, capsys):
+    plan = sweep.prepare(tmp_path / "s", data_dir=str(fake_scene), eval_max_images=1)
+    (run,) = plan.runs
+    _fake_metrics(run, psnr=30.0, eval_max_images=1)
+    # As if trained when density_noise defaulted to 0.5: the same name, another config.
+    dataclasses.replace(run.config, density_noise=0.5).save(run.run_dir / "config.json")
+    assert sweep.Sweeper(plan).run_one(1, run) == "failed"
+    assert (
+        "trained with other values: density_noise (saved 0.5, now 0.0)" in capsys.readouterr().out
+    )
+    assert not sweep.collect_results(plan)[0].finished
+    run.config.save(run.run_dir / "config.json")
+    assert sweep.Sweeper(plan).run_one(1, run) == "skipped"
+    assert sweep.collect_results(plan)[0].psnr == 30.0
+
+
+def test_unhashed_fields_are_ones_train_lets_change_on_resume():
+    assert sweep.NOT_HASHED <= config_lib.SAFE_TO_CHANGE_ON_RESUME
+
+
+def test_without_base_or_data_dir_the_demo_preset_applies(tmp_path, monkeypatch):
+    # As for jaxnerf.train. A stand-in for the built-in scene saves generating it.
+    monkeypatch.setattr(
+        scene, "builtin_scene_dir", lambda: _fake_scene(tmp_path / "builtin_v1_seed0_size64")
+    )
+    (run,) = sweep.prepare(tmp_path / "s").runs
+    for name, value in config_lib.DEMO_PRESET.items():
+        if name != "eval_at_end":
+            assert getattr(run.config, name) == value, name
+    assert run.config.eval_at_end is False  # The sweep evaluates by itself.
+
+
+def _read_sweep_flagfile(path: pathlib.Path) -> dict[str, list[str]]:
+    values: dict[str, list[str]] = {}
+    for raw_line in path.read_text().splitlines():
+        line = raw_line.strip()
+        if line and not line.startswith("#"):
+            name, _, value = line.removeprefix("--").partition("=")
+            values.setdefault(name, []).append(value)
+    return values
+
+
+@pytest.mark.parametrize(
+    "preset",
+    sorted((REPO_ROOT / "experiments" / "sweeps").glob("*.flags")),
+    ids=lambda path: path.name,
+)
+def test_presets_are_valid_sweeps(preset, tmp_path, monkeypatch):
+    monkeypatch.chdir(REPO_ROOT)  # Presets name their files from the repository root.
+    values = _read_sweep_flagfile(preset)
+    known = {"sweep_dir", "base", "data_dir", "grid", "variant", "set", "seeds"}
+    assert set(values) <= known | {"eval_max_images", "parallel"}
+    plan = sweep.prepare(
+        tmp_path / "s",
+        base=values.get("base", [""])[0],
+        grid=values.get("grid", []),
+        variants=values.get("variant", []),
+        sets=values.get("set", []),
+        seeds=values.get("seeds", [""])[0],
+        data_dir=str(_fake_scene(tmp_path / "scene")),
+        eval_max_images=int(values.get("eval_max_images", ["0"])[0]),
+    )
+    assert len(plan.runs) >= 4
+    assert values["sweep_dir"][0].startswith("runs/")  # Ignored by git.
+
+
+def test_cli_reports_a_bad_flag_in_one_line(tmp_path):
+    result = _sweep_cli("--grid=num_freqz_xyz=0,4", f"--sweep_dir={tmp_path / 's'}")
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("jaxnerf: error: --grid=num_freqz_xyz=0,4: unknown config field")
+
+
+def test_cli_dry_run_lists_a_preset(tmp_path, fake_scene):
+    result = _sweep_cli(
+        "--flagfile=experiments/sweeps/smoke.flags",
+        f"--data_dir={fake_scene}",
+        f"--sweep_dir={tmp_path / 's'}",
+        "--dry_run",
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.count("[to run]") == 8
+    assert "num_freqs_xyz=4,num_fine_samples=16,seed=1__" in result.stdout
+    assert not (tmp_path / "s").exists()
+
+
+# ---------------------------------------------------------------------------------------
+# Results from run folders (no training: metrics written by hand).
+
+
+def _fake_metrics(run: sweep.Run, psnr: float, eval_max_images: int) -> None:
+    """The files a finished run leaves: its test metrics and the sweep's record."""
+    run.metrics_path.parent.mkdir(parents=True, exist_ok=True)
+    metrics = {"step": run.config.max_steps, "psnr": psnr, "ssim": 0.5}
+    run.metrics_path.write_text(json.dumps(metrics))
+    status = {"trained": True, "train_seconds": 1.0, "eval_max_images": eval_max_images}
+    (run.run_dir / sweep.STATUS_FILE).write_text(json.dumps(status))
+
+
+def _read_csv(path: pathlib.Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_results_average_over_seeds_and_plot_each_axis(tmp_path, fake_scene):
+    plan = sweep.prepare(
+        tmp_path / "s",
+        variants=["a:", "b:use_viewdirs=false"],
+        grid=["num_freqs_xyz=0,4"],
+        seeds="0,1",
+        data_dir=str(fake_scene),
+        eval_max_images=2,
+    )
+    assert [r.description for r in plan.runs[:3]] == [
+        "variant=a,num_freqs_xyz=0,seed=0",
+        "variant=a,num_freqs_xyz=0,seed=1",
+        "variant=a,num_freqs_xyz=4,seed=0",
+    ]
+    for i, run in enumerate(plan.runs[:-1]):
+        _fake_metrics(run, psnr=20.0 + i, eval_max_images=2)
+    # Evaluated on another number of test images than asked for: not finished.
+    _fake_metrics(plan.runs[-1], psnr=99.0, eval_max_images=1)
+    written, note = sweep.write_results(plan, "python -m experiments.sweep ...")
+    assert note is None
+    assert {p.name for p in written if p.suffix == ".png"} == {
+        "psnr_vs_variant.png",
+        "psnr_vs_num_freqs_xyz.png",
+    }
+    runs = _read_csv(plan.sweep_dir / "results.csv")
+    assert [r["finished"] for r in runs] == ["yes"] * 7 + ["no"]
+    assert runs[-1]["psnr"] == ""
+    summary = _read_csv(plan.sweep_dir / "results_summary.csv")
+    assert [(s["variant"], s["num_freqs_xyz"], s["finished"]) for s in summary] == [
+        ("a", "0", "2"),
+        ("a", "4", "2"),
+        ("b", "0", "2"),
+        ("b", "4", "1"),
+    ]
+    assert float(summary[0]["psnr_mean"]) == 20.5
+    assert float(summary[0]["psnr_std"]) == pytest.approx(math.sqrt(0.5))  # Sample std.
+    assert summary[3]["psnr_std"] == ""
+    report = (plan.sweep_dir / "results.md").read_text()
+    assert "| a | 0 | 2/2 | 20.50 ± 0.71 |" in report
+    assert "![psnr_vs_variant.png](psnr_vs_variant.png)" in report
+    # A sweep asking for another number of test images evaluates again.
+    again = sweep.prepare(
+        tmp_path / "s",
+        variants=["a:", "b:use_viewdirs=false"],
+        grid=["num_freqs_xyz=0,4"],
+        seeds="0,1",
+        data_dir=str(fake_scene),
+        eval_max_images=3,
+    )
+    assert not any(sweep.is_finished(run, again.eval_max_images) for run in again.runs)
+
+
+# ---------------------------------------------------------------------------------------
+# A tiny sweep end to end.
+
+
+@pytest.fixture(scope="module")
+def tiny_inputs(tmp_path_factory) -> tuple[pathlib.Path, pathlib.Path]:
+    """(base flagfile, scene folder); the JAX cache goes beside them."""
+    root = tmp_path_factory.mktemp("sweep_inputs")
+    data_dir = scene.write_builtin_scene(
+        root / "scene", image_size=16, num_train=2, num_val=1, num_test=1
+    )
+    base = root / "tiny.flags"
+    base.write_text(TINY_BASE)
+    return base, data_dir
+
+
+def _plan(sweep_dir: pathlib.Path, tiny_inputs) -> sweep.Plan:
+    base, data_dir = tiny_inputs
+    return sweep.prepare(
+        sweep_dir,
+        base=str(base),
+        grid=TINY_GRID,
+        seeds="0",
+        data_dir=str(data_dir),
+        eval_max_images=1,
+    )
+
+
+def _run_tiny_sweep(sweep_dir: pathlib.Path, tiny_inputs) -> subprocess.CompletedProcess:
+    base, data_dir = tiny_inputs
+    result = _sweep_cli(
+        f"--base={base}",
+        *[f"--grid={spec}" for spec in TINY_GRID],
+        "--seeds=0",
+        f"--data_dir={data_dir}",
+        f"--sweep_dir={sweep_dir}",
+        "--eval_max_images=1",
+        "--parallel=2",
+        cache_dir=base.parent / "jax_cache",
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    return result
+
+
+@pytest.fixture(scope="module")
+def finished_sweep(tmp_path_factory, tiny_inputs) -> tuple[pathlib.Path, str]:
+    """An uninterrupted 2x1 sweep: (its folder, its stdout)."""
+    sweep_dir = tmp_path_factory.mktemp("sweep") / "tiny"
+    return sweep_dir, _run_tiny_sweep(sweep_dir, tiny_inputs).stdout
+
+
+def _metrics_only(sweep_dir: pathlib.Path) -> list[list[dict[str, str]]]:
+    """Both results tables without the timing columns, which differ between equal runs."""
+    tables = []
+    for name in ("results.csv", "results_summary.csv"):
+        rows = _read_csv(sweep_dir / name)
+        tables.append(
+            [{k: v for k, v in r.items() if not k.startswith(sweep.TIMING_COLUMNS)} for r in rows]
+        )
+    return tables
+
+
+def test_tiny_sweep_trains_evaluates_and_reports(finished_sweep, tiny_inputs):
+    sweep_dir, stdout = finished_sweep
+    plan = _plan(sweep_dir, tiny_inputs)
+    assert "[1/2 " in stdout and "[2/2 " in stdout and stdout.count(": done: test PSNR") == 2
+    rows = _read_csv(sweep_dir / "results.csv")
+    assert [r["run"] for r in rows] == [run.name for run in plan.runs]
+    assert [r["num_freqs_xyz"] for r in rows] == ["0", "2"]
+    for row in rows:
+        assert row["finished"] == "yes" and row["steps"] == "10" and row["seed"] == "0"
+        assert math.isfinite(float(row["psnr"])) and math.isfinite(float(row["ssim"]))
+        assert float(row["train_seconds"]) > 0 and float(row["rays_per_sec"]) > 0
+    summary = _read_csv(sweep_dir / "results_summary.csv")
+    assert [s["psnr_mean"] for s in summary] == [r["psnr"] for r in rows]
+    report = (sweep_dir / "results.md").read_text()
+    assert "## Mean over seeds" in report and plan.runs[1].name in report
+    png = sweep_dir / "psnr_vs_num_freqs_xyz.png"
+    assert png.read_bytes().startswith(b"\x89PNG")
+    for run in plan.runs:
+        # run.flags carried the resolved config to train exactly.
+        assert Config.load(run.run_dir / "config.json") == run.config
+        assert (run.run_dir / "train.log").is_file() and (run.run_dir / "eval.log").is_file()
+
+
+def test_rerunning_a_finished_sweep_trains_nothing(finished_sweep, tiny_inputs):
+    sweep_dir, _ = finished_sweep
+    watched = [*sweep_dir.glob("*/metrics.jsonl"), *sweep_dir.glob("*/*.log")]
+    before = {path: path.read_text() for path in watched}
+    results_before = (sweep_dir / "results.csv").read_text()
+    stdout = _run_tiny_sweep(sweep_dir, tiny_inputs).stdout
+    assert stdout.count("skipped, finished (eval_test_10)") == 2
+    assert "training" not in stdout and "evaluating" not in stdout
+    assert {path: path.read_text() for path in watched} == before
+    # The train times come from each run's sweep_run.json: even they are unchanged.
+    assert (sweep_dir / "results.csv").read_text() == results_before
+
+
+def test_a_killed_sweep_resumes_to_the_same_results(finished_sweep, tiny_inputs, tmp_path):
+    original, _ = finished_sweep
+    sweep_dir = tmp_path / "tiny"
+    shutil.copytree(original, sweep_dir)
+    evaluating, training = _plan(sweep_dir, tiny_inputs).runs
+    # Killed while evaluating: training finished, no test metrics yet.
+    shutil.rmtree(evaluating.metrics_path.parent)
+    # Killed while training: the step-10 row was logged but only the step-5 checkpoint
+    # saved, and the sweep had not yet recorded the run as trained.
+    shutil.rmtree(training.metrics_path.parent)
+    shutil.rmtree(training.run_dir / "checkpoints" / "10")
+    (training.run_dir / sweep.STATUS_FILE).unlink()
+
+    stdout = _run_tiny_sweep(sweep_dir, tiny_inputs).stdout
+    assert f"{evaluating.description}: evaluating" in stdout
+    assert f"{training.description}: resuming training from its checkpoint" in stdout
+    assert (evaluating.run_dir / "train.log").read_text().count("jaxnerf.train") == 1
+    assert "checkpoints/5" in (training.run_dir / "train.log").read_text().split("Resumed from")[1]
+    assert _metrics_only(sweep_dir) == _metrics_only(original)
+
+
+def test_without_matplotlib_the_tables_are_still_written(
+    finished_sweep, tiny_inputs, tmp_path, monkeypatch
+):
+    original, _ = finished_sweep
+    sweep_dir = tmp_path / "tiny"
+    shutil.copytree(original, sweep_dir, ignore=shutil.ignore_patterns("*.png", "checkpoints"))
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # Makes `import matplotlib` fail.
+    written, note = sweep.write_results(_plan(sweep_dir, tiny_inputs), "command")
+    assert "matplotlib is not installed" in note
+    assert sorted(p.name for p in written) == ["results.csv", "results.md", "results_summary.csv"]
+    assert not list(sweep_dir.glob("*.png"))
+    assert _metrics_only(sweep_dir) == _metrics_only(original)
