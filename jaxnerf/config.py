@@ -27,6 +27,7 @@ SAFE_TO_CHANGE_ON_RESUME = frozenset(
         "chunk",
         "eval_at_end",
         "eval_max_images",
+        "max_nonfinite_steps",
     }
 )
 
@@ -86,6 +87,9 @@ class Config:
     print_every: int = _field(100, "Steps between progress lines and metrics.jsonl rows.")
     checkpoint_every: int = _field(5000, "Steps between checkpoints.")
     keep_checkpoints: int = _field(3, "Newest checkpoints kept on disk.")
+    max_nonfinite_steps: int = _field(
+        10, "Consecutive skipped steps with a non-finite loss before training stops."
+    )
     chunk: int = _field(4096, "Rays per rendering chunk at evaluation.")
     eval_at_end: bool = _field(False, "Evaluate on the test split when training ends.")
     eval_max_images: int = _field(0, "Test images evaluated by eval_at_end (0: all).")
@@ -104,6 +108,7 @@ class Config:
             "keep_checkpoints",
             "chunk",
             "factor",
+            "max_nonfinite_steps",
         ]
         for name in positive:
             if getattr(self, name) <= 0:

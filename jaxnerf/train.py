@@ -112,6 +112,7 @@ def train(config: Config, until_step: int | None = None) -> training.TrainState:
     stop = _StopRequest()
     log_path = train_dir / "metrics.jsonl"
     window_start, window_steps, first_step = time.perf_counter(), 0, True
+    nonfinite_in_a_row = 0
     try:
         while step < last_step:
             if stop.signal_name:
@@ -121,16 +122,20 @@ def train(config: Config, until_step: int | None = None) -> training.TrainState:
                     f"Resume with the same command (--train_dir={train_dir})."
                 )
                 sys.exit(130)
-            new_state, stats = training.train_step(state, all_rays, all_pixels, compile_config)
-            loss = float(stats["loss"])
-            if not math.isfinite(loss):
-                last = checkpointer.latest_step()
-                raise TrainingError(
-                    f"The loss became {loss} at step {step}; stopped without saving it. "
-                    f"The last good checkpoint is step {last} in {checkpointer.directory}. "
-                    "Try a lower --lr_init or more --lr_warmup_steps."
-                )
-            state, step = new_state, step + 1
+            state, stats = training.train_step(state, all_rays, all_pixels, compile_config)
+            step += 1
+            if not bool(stats["finite"]):
+                nonfinite_in_a_row += 1
+                print(f"step {step}: non-finite loss {float(stats['loss'])}; step skipped.")
+                if nonfinite_in_a_row >= config.max_nonfinite_steps:
+                    raise TrainingError(
+                        f"The loss was non-finite for {nonfinite_in_a_row} steps in a row (up to "
+                        f"step {step}); training stopped. The last good checkpoint is step "
+                        f"{checkpointer.latest_step()} in {checkpointer.directory}. Try a lower "
+                        "--lr_init or more --lr_warmup_steps, and check the images for NaNs."
+                    )
+            else:
+                nonfinite_in_a_row = 0
             if first_step:
                 # Compilation is timed apart, so rays/s measures steady-state steps.
                 print(

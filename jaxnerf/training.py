@@ -77,7 +77,8 @@ def train_step(
 
     all_rays: Rays with leading shape [num_rays], every training ray.
     all_pixels: [num_rays, 3] float32, their colours.
-    Returns: the next state and {"loss", "psnr", "mse", "mse_coarse", "acc", "lr"}.
+    Returns: the next state and {"loss", "psnr", "mse", "mse_coarse", "acc", "lr",
+      "finite"}; a step whose loss or gradients are not finite changes no parameter.
     """
     batch_key, render_key = jax.random.split(step_key(config, state.step))
     index = jax.random.randint(batch_key, (config.batch_size,), 0, all_pixels.shape[0])
@@ -87,7 +88,17 @@ def train_step(
     )
     updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    stats = dict(stats, loss=loss, psnr=mse_to_psnr(stats["mse"]))
+    # A non-finite loss or gradient must not reach the parameters or Adam's moments:
+    # such a step is skipped (the step counter still advances, keeping keys aligned).
+    finite = jnp.isfinite(loss) & jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)])
+    )
+    params, opt_state = jax.tree.map(
+        lambda new, old: jnp.where(finite, new, old),
+        (params, opt_state),
+        (state.params, state.opt_state),
+    )
+    stats = dict(stats, loss=loss, psnr=mse_to_psnr(stats["mse"]), finite=finite)
     stats["lr"] = learning_rate(state.step, config)
     return TrainState(step=state.step + 1, params=params, opt_state=opt_state), stats
 

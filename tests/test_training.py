@@ -124,3 +124,28 @@ def test_render_path_writes_frames_and_gif(scene_config, tmp_path):
     assert frames.shape[:3] == (2, 16, 16)
     for name in ("rgb_000.png", "depth_001.png", "acc_001.png", "depth.gif"):
         assert (out / name).is_file()
+
+
+def test_non_finite_steps_are_skipped_then_stop_training(scene_config, tmp_path, monkeypatch):
+    real_split_rays = datasets.split_rays
+
+    def nan_pixels(split, config):
+        rays, pixels = real_split_rays(split, config)
+        return rays, np.full_like(pixels, np.nan)
+
+    monkeypatch.setattr(train_lib.datasets, "split_rays", nan_pixels)
+    cfg = dataclasses.replace(
+        scene_config,
+        train_dir=str(tmp_path),
+        max_steps=20,
+        checkpoint_every=2,
+        max_nonfinite_steps=3,
+    )
+    with pytest.raises(train_lib.TrainingError, match="non-finite for 3 steps"):
+        train_lib.train(cfg)
+    # The checkpoint written on the way holds the untouched initial parameters.
+    checkpointer = checkpoints.Checkpointer(tmp_path)
+    assert checkpointer.latest_step() == 2
+    restored = checkpointer.restore(training.init_state(cfg))
+    assert _leaves_equal(restored.params, training.init_state(cfg).params)
+    checkpointer.close()
