@@ -206,6 +206,8 @@ DEMO_PRESET: dict[str, Any] = {
     "checkpoint_every": 350,
     "near": 2.0,
     "far": 6.0,
+    # The built-in scene is rendered through pixel centres, as a real renderer does.
+    "pixel_centers": True,
     "eval_at_end": True,
 }
 
