@@ -38,7 +38,7 @@ flags.DEFINE_list("presets", ["blender_paper", "blender_cpu"], "Presets in exper
 flags.DEFINE_integer("batch_size", 1024, "Rays per train step for the timing.")
 flags.DEFINE_integer("steps", 5, "Timed train steps per preset (after one warm-up).")
 flags.DEFINE_integer("render_size", 200, "Rendered image side, in pixels.")
-flags.DEFINE_integer("render_repeats", 3, "Timed renders per preset.")
+flags.DEFINE_integer("render_repeats", 1, "Timed renders per preset.")
 flags.DEFINE_list("memory_batch_sizes", ["1024", "4096"], "Batch sizes for the memory check.")
 flags.DEFINE_string("memory_preset", "blender_paper", "Preset for the memory check.")
 flags.DEFINE_bool("child_rss", True, "Measure peak RSS in a child process per batch size.")
@@ -129,7 +129,8 @@ def time_render(config: config_lib.Config, size: int, repeats: int) -> dict:
     compile_seconds = time.perf_counter() - start
     num_chunks = -(-size * size // chunk)
     flops = _flops(compiled) * num_chunks
-    model.render_image(params, image_rays, config, chunk)  # Warm-up.
+    # Warm up the renderer's jit cache on one chunk, not a whole (slow) image.
+    jax.block_until_ready(model._render_chunk(params, chunk_rays, config))
     seconds = _median_seconds(
         lambda: model.render_image(params, image_rays, config, chunk), repeats
     )
