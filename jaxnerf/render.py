@@ -64,10 +64,18 @@ def render_path(
     fps: int = 30,
     chunk: int | None = None,
     out_root: str | pathlib.Path | None = None,
+    downscale: int = 1,
 ) -> pathlib.Path:
-    """Renders the run's camera path; returns the folder with frames and videos."""
+    """Renders the run's camera path; returns the folder with frames and videos.
+
+    downscale: render frames this many times smaller than the training images
+      (same field of view), for quick previews on a CPU.
+    """
     split = datasets.load_split(config, "train")
     name, poses = path_poses(config, split, num_frames)
+    height, width = split.height // downscale, split.width // downscale
+    # Scaling the focal with the image keeps the field of view (NDC uses it too).
+    focal = split.focal * (width / split.width)
     out_dir = pathlib.Path(out_root or config.train_dir) / f"render_{name}_{step}"
     out_dir.mkdir(parents=True, exist_ok=True)
     # Depth is shown between the sampling bounds (NDC 0..1 for forward-facing scenes).
@@ -75,7 +83,7 @@ def render_path(
     videos = {"rgb": [], "depth": [], "acc": []}
     start = time.perf_counter()
     for i, pose in enumerate(poses):
-        rays = datasets.camera_rays(split.height, split.width, split.focal, pose, config)
+        rays = datasets.camera_rays(height, width, focal, pose, config)
         out = model.render_image(params, rays, config, chunk or config.chunk)
         depth = colorize((out["depth"] - near) / (far - near)) * out["acc"][..., None]
         frames = {"rgb": out["rgb"], "depth": depth, "acc": out["acc"]}
@@ -102,6 +110,7 @@ def define_flags() -> None:
     flags.DEFINE_integer("num_frames", 120, "Frames on the path.")
     flags.DEFINE_integer("fps", 30, "Frames per second of the videos.")
     flags.DEFINE_integer("chunk", 0, "Rays per rendering chunk (0: the run's config).")
+    flags.DEFINE_integer("downscale", 1, "Render frames N times smaller (a quick preview).")
     flags.mark_flag_as_required("train_dir")
 
 
@@ -112,10 +121,18 @@ def main(argv: list[str]) -> None:
 
     quiet_library_logs()
     FLAGS = flags.FLAGS
-    if FLAGS.num_frames <= 0 or FLAGS.fps <= 0 or FLAGS.chunk < 0:
-        raise ConfigError("--num_frames and --fps must be positive, --chunk >= 0.")
+    if FLAGS.num_frames <= 0 or FLAGS.fps <= 0 or FLAGS.chunk < 0 or FLAGS.downscale <= 0:
+        raise ConfigError("--num_frames, --fps and --downscale must be positive, --chunk >= 0.")
     config, state = restore_run(FLAGS.train_dir, FLAGS.data_dir)
-    render_path(config, state.params, int(state.step), FLAGS.num_frames, FLAGS.fps, FLAGS.chunk)
+    render_path(
+        config,
+        state.params,
+        int(state.step),
+        FLAGS.num_frames,
+        FLAGS.fps,
+        FLAGS.chunk,
+        downscale=FLAGS.downscale,
+    )
 
 
 if __name__ == "__main__":

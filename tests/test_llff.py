@@ -1,6 +1,7 @@
 import dataclasses
 import shutil
 
+import imageio.v3 as iio
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -154,6 +155,21 @@ def test_llff_trains_and_renders_a_spiral(fern_dir, tiny_config, tmp_path):
         train_dir=str(tmp_path),
     )
     state = train_lib.train(cfg)
-    out = render.render_path(cfg, state.params, 2, num_frames=2)
+    out = render.render_path(cfg, state.params, 2, num_frames=2, downscale=3)
     assert out.name == "render_spiral_2"
     assert (out / "rgb.gif").is_file() and (out / "depth_001.png").is_file()
+    assert iio.imread(out / "rgb_000.png").shape[:2] == (378 // 3, 504 // 3)
+
+
+def test_downscaled_render_rays_subsample_the_full_size_rays():
+    # Scaling the focal with the image keeps the field of view: with rays through
+    # pixel corners, the rays of a half-size frame are every other full-size ray.
+    from jaxnerf.config import Config
+
+    cfg = Config(dataset="llff", near=0.0, far=1.0)
+    pose = np.eye(4)[:3]
+    pose[:, 3] = [0.1, -0.2, 0.3]
+    full = datasets.camera_rays(24, 32, 30.0, pose, cfg)
+    half = datasets.camera_rays(12, 16, 15.0, pose, cfg)
+    for a, b in zip(half, full, strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b)[::2, ::2], atol=1e-6)
