@@ -1,6 +1,15 @@
 """Readers that turn scene files into numpy arrays of images, poses and rays.
 
-Every problem with the files raises DataError naming the file and what to do.
+Every problem with the files raises DataError naming the file (and the frame or row)
+and saying what to do; nothing the files hold reaches the rays unchecked:
+
+- images must be RGB or RGBA (palette images are expanded); grayscale and other colour
+  spaces are refused. Pixels are scaled to [0, 1] by their bit depth (8 or 16 bits;
+  Pillow decodes 16-bit colour PNGs at 8-bit precision). An RGB Blender image gets
+  alpha 1 (no background compositing); a split may not mix RGB and RGBA files.
+- poses must be finite rigid camera-to-world transforms: 4x4 with bottom row
+  [0, 0, 0, 1] (or 3x4), the 3x3 part a rotation (orthonormal, determinant +1).
+- camera_angle_x must be a number in (0, pi); LLFF bounds positive with near < far.
 """
 
 from __future__ import annotations
@@ -20,6 +29,15 @@ from jaxnerf.config import Config
 from jaxnerf.errors import DataError
 
 SPLITS = ("train", "val", "test")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+# Largest |R^T R - I| entry accepted as a rotation: far above the rounding of stored
+# poses (~1e-7), far below any real scale or shear.
+ROTATION_TOLERANCE = 1e-2
+
+# Pillow modes read as colour images; palette images are expanded to RGB(A) by imageio.
+_COLOUR_MODES = ("RGB", "RGBA", "P")
+_GRAYSCALE_MODES = ("1", "L", "LA", "La", "I", "I;16", "I;16B", "I;16L", "I;16N", "F")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,6 +55,7 @@ class SceneSplit:
     focal: float
     names: tuple[str, ...]
     bounds: np.ndarray | None = None  # [num_images, 2] near/far depths (LLFF only).
+    channels: int | None = None  # Channels of the image files: 4 RGBA, 3 RGB.
 
     @property
     def height(self) -> int:
@@ -55,56 +74,193 @@ def downsample(images: np.ndarray, factor: int) -> np.ndarray:
     return images.reshape(n, h // factor, factor, w // factor, factor, c).mean(axis=(2, 4))
 
 
+def _reason(error: Exception) -> str:
+    """The first line of an exception's text, short enough for a one-paragraph message."""
+    lines = str(error).strip().splitlines()
+    text = lines[0] if lines else type(error).__name__
+    return text if len(text) <= 200 else text[:200] + "..."
+
+
+def _fits_float32(value: float) -> bool:
+    return math.isfinite(value) and abs(value) < float(np.finfo(np.float32).max)
+
+
+def _path_kind(path: pathlib.Path) -> str:
+    """'file', 'folder', 'missing' or 'other'; DataError when the path cannot be inspected."""
+    try:
+        if path.is_file():
+            return "file"
+        if path.is_dir():
+            return "folder"
+        return "other" if path.exists() else "missing"
+    except OSError as e:  # E.g. a name too long, or a folder without search permission.
+        raise DataError(f"Cannot access {path} ({_reason(e)}); check the path.") from None
+
+
+def _short(value: object) -> str:
+    """repr of a value read from a file, cut to a length fit for a message."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:60] + "..."
+
+
 def _read_json(path: pathlib.Path) -> dict:
-    if not path.is_file():
+    if _path_kind(path) != "file":
+        what = "Missing" if _path_kind(path) == "missing" else "Not a file:"
+        hint = ""
+        if _path_kind(path.parent / "poses_bounds.npy") == "file":
+            hint = " The folder holds poses_bounds.npy: an LLFF scene? Add --dataset=llff."
         raise DataError(
-            f"Missing {path}. A Blender-format scene folder holds transforms_train.json, "
-            "transforms_val.json and transforms_test.json; check --data_dir."
+            f"{what} {path}. A Blender-format scene folder holds transforms_train.json, "
+            "transforms_val.json and transforms_test.json; check --data_dir." + hint
         )
     try:
-        with open(path) as f:
+        with open(path, encoding="utf-8-sig") as f:
             meta = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DataError(f"{path} is not valid JSON ({e}). Fix or re-download the file.") from None
+    except (ValueError, RecursionError) as e:  # JSONDecodeError and UnicodeDecodeError.
+        raise DataError(
+            f"{path} is not valid JSON ({_reason(e)}). Fix or re-download the file."
+        ) from None
+    except OSError as e:
+        raise DataError(f"Cannot read {path} ({_reason(e)}); check its permissions.") from None
     if not isinstance(meta, dict):
         raise DataError(f"{path} must hold a JSON object with 'camera_angle_x' and 'frames'.")
     return meta
 
 
-def _read_rgba(path: pathlib.Path) -> np.ndarray:
-    """[H, W, 4] float32 in [0, 1] (an RGB file gets alpha 1)."""
-    if not path.is_file():
-        raise DataError(f"Missing image {path}, named by a frame's file_path in the transforms.")
+def pixels_to_unit(pixels: np.ndarray, path: pathlib.Path) -> np.ndarray:
+    """Integer pixels -> float32 in [0, 1], scaled by their bit depth.
+
+    pixels: [H, W, C] uint8 (divided by 255) or uint16 (divided by 65535).
+    path: the image file, for the message when the type is neither.
+    """
+    if pixels.dtype == np.uint8:
+        return pixels.astype(np.float32) / np.float32(255.0)
+    if pixels.dtype == np.uint16:
+        return pixels.astype(np.float32) / np.float32(65535.0)
+    raise DataError(f"{path} holds {pixels.dtype} pixels; 8- or 16-bit RGB(A) images are expected.")
+
+
+def _read_image(path: pathlib.Path, named_by: str) -> tuple[np.ndarray, int]:
+    """Reads one RGB or RGBA image file.
+
+    named_by: what refers to the file (a frame of a transforms JSON, a folder).
+    Returns: ([H, W, 4] float32 RGBA in [0, 1], alpha 1 for RGB files; the file's
+      channel count, 3 or 4).
+    """
+    kind = _path_kind(path)
+    if kind == "missing":
+        raise DataError(f"Missing image {path} (named by {named_by}).")
+    if kind != "file":
+        raise DataError(f"Image {path} is not a file (named by {named_by}).")
     try:
-        image = iio.imread(path)
-    except Exception as e:  # imageio raises many types for undecodable files.
-        raise DataError(f"Cannot read image {path} ({e}). Is it a valid PNG?") from None
-    if image.dtype != np.uint8:
-        raise DataError(f"{path} is {image.dtype}; 8-bit images are expected.")
-    if image.ndim != 3 or image.shape[-1] not in (3, 4):
-        raise DataError(f"{path} has shape {image.shape}; RGB or RGBA images are expected.")
-    image = image.astype(np.float32) / 255.0
-    if image.shape[-1] == 3:
-        image = np.concatenate([image, np.ones_like(image[..., :1])], axis=-1)
-    return image
+        with iio.imopen(path, "r", plugin="pillow") as file:
+            meta = file.metadata(index=0)
+            mode = meta["mode"]
+            pixels = None
+            if mode in _COLOUR_MODES:
+                # imageio expands a palette to its RGB colours, dropping a tRNS alpha.
+                expand = "RGBA" if mode == "P" and "transparency" in meta else None
+                pixels = file.read(index=0, mode=expand)
+    except Exception as e:  # Pillow and imageio raise many types for undecodable files.
+        raise DataError(
+            f"Cannot read image {path} ({_reason(e)}): it is truncated or not a PNG/JPEG "
+            f"image (named by {named_by}). Re-export or re-download it."
+        ) from None
+    if mode in _GRAYSCALE_MODES:
+        raise DataError(
+            f"{path} is a grayscale image (Pillow mode {mode}); RGB or RGBA images are "
+            "expected. Convert it, e.g. with Pillow's Image.convert('RGBA')."
+        )
+    if pixels is None:
+        raise DataError(
+            f"{path} has Pillow mode {mode}; RGB or RGBA images are expected. Convert it."
+        )
+    if pixels.ndim != 3 or pixels.shape[-1] not in (3, 4):
+        raise DataError(f"{path} has shape {pixels.shape}; RGB or RGBA images are expected.")
+    channels = pixels.shape[-1]
+    rgba = pixels_to_unit(pixels, path)
+    if channels == 3:
+        rgba = np.concatenate([rgba, np.ones_like(rgba[..., :1])], axis=-1)
+    return rgba, channels
+
+
+def check_pose(pose: np.ndarray, where: str) -> np.ndarray:
+    """Raises DataError unless pose is a finite rigid camera-to-world transform.
+
+    pose: [4, 4] (bottom row [0, 0, 0, 1]) or [3, 4] float64.
+    where: the file and frame or row, for messages.
+    Returns: the [4, 4] pose as float32.
+    """
+    with np.errstate(over="ignore"):
+        pose32 = pose.astype(np.float32)
+    if not np.all(np.isfinite(pose32)):
+        raise DataError(f"{where} has non-finite values (NaN, inf or beyond float32).")
+    pose = pose32.astype(np.float64)
+    if pose.shape == (4, 4) and np.abs(pose[3] - [0, 0, 0, 1]).max() > 1e-3:
+        raise DataError(
+            f"{where} has bottom row {pose[3].tolist()}; a camera pose ends in [0, 0, 0, 1]."
+        )
+    rotation = pose[:3, :3]
+    largest = np.abs(rotation).max()
+    det = np.linalg.det(rotation)
+    if largest == 0 or abs(det) <= 1e-6 * largest**3:
+        raise DataError(
+            f"{where} is not invertible: its 3x3 rotation part is singular (determinant "
+            f"{det:.3g}). A pose is a camera-to-world rotation and position."
+        )
+    deviation = np.abs(rotation.T @ rotation - np.eye(3)).max()
+    if deviation > ROTATION_TOLERANCE:
+        raise DataError(
+            f"{where} is not a rigid transform: its 3x3 part has scale or shear "
+            f"(|R^T R - I| up to {deviation:.3g}). Poses must be camera-to-world rotations "
+            "plus positions, without scale."
+        )
+    if det < 0:
+        raise DataError(
+            f"{where} is a reflection (determinant {det:.3g}); camera-to-world rotations "
+            "have determinant +1 (right-handed axes)."
+        )
+    out = np.eye(4, dtype=np.float32)
+    out[:3] = pose32[:3]
+    return out
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _matrix_from_json(value: object, where: str) -> np.ndarray:
+    """A JSON list of rows of numbers -> [rows, 4] float64; refuses strings, booleans, null."""
+    if not isinstance(value, list) or not all(isinstance(row, list) for row in value):
+        raise DataError(f"{where} must be a list of rows of numbers (4x4, or 3x4).")
+    if len(value) not in (3, 4) or any(len(row) != 4 for row in value):
+        shape = f"{len(value)} rows of lengths {[len(row) for row in value]}"
+        raise DataError(f"{where} has {shape}; expected 4x4 (or 3x4).")
+    for row in value:
+        for entry in row:
+            if not _is_number(entry):
+                raise DataError(f"{where} holds {_short(entry)}; every entry must be a number.")
+    try:
+        return np.array(value, dtype=np.float64)
+    except OverflowError:  # An integer beyond float64.
+        raise DataError(f"{where} has non-finite values (an integer beyond float).") from None
 
 
 def _frame_pose(frame: object, index: int, path: pathlib.Path) -> tuple[str, np.ndarray]:
     if not isinstance(frame, dict) or "file_path" not in frame or "transform_matrix" not in frame:
         raise DataError(f"{path}: frame {index} needs 'file_path' and 'transform_matrix'.")
-    if not isinstance(frame["file_path"], str):
-        raise DataError(f"{path}: frame {index} 'file_path' must be a string.")
-    try:
-        pose = np.asarray(frame["transform_matrix"], dtype=np.float32)
-    except (TypeError, ValueError):
-        raise DataError(f"{path}: frame {index} 'transform_matrix' is not numeric.") from None
-    if pose.shape != (4, 4):
-        raise DataError(
-            f"{path}: frame {index} 'transform_matrix' has shape {pose.shape}, expected 4x4."
-        )
-    if not np.all(np.isfinite(pose)):
-        raise DataError(f"{path}: frame {index} 'transform_matrix' has non-finite values.")
-    return frame["file_path"], pose
+    if not isinstance(frame["file_path"], str) or not frame["file_path"]:
+        raise DataError(f"{path}: frame {index} 'file_path' must be a non-empty string.")
+    where = f"{path}: frame {index} 'transform_matrix'"
+    return frame["file_path"], check_pose(
+        _matrix_from_json(frame["transform_matrix"], where), where
+    )
+
+
+def _frame_image_path(root: pathlib.Path, file_path: str) -> pathlib.Path:
+    """The image a frame names: its file_path, with '.png' added unless it has an image suffix."""
+    has_suffix = file_path.lower().endswith(IMAGE_SUFFIXES)
+    return root / (file_path if has_suffix else file_path + ".png")
 
 
 def load_blender(
@@ -118,36 +274,48 @@ def load_blender(
     white_background: composite RGBA on white (else on black).
     """
     root = pathlib.Path(data_dir)
-    if not root.exists():
+    if _path_kind(root) == "missing":
         raise DataError(f"Data folder {root} does not exist; check --data_dir.")
-    if not root.is_dir():
+    if _path_kind(root) != "folder":
         raise DataError(f"--data_dir {root} is a file; it must be the scene's folder.")
     if split not in SPLITS:
         raise DataError(f"Unknown split {split!r}; use one of {SPLITS}.")
     json_path = root / f"transforms_{split}.json"
     meta = _read_json(json_path)
     angle = meta.get("camera_angle_x")
-    if isinstance(angle, bool) or not isinstance(angle, (int, float)):
-        raise DataError(f"{json_path}: 'camera_angle_x' (radians, a number) is missing or invalid.")
-    if not 0 < angle < math.pi:
-        raise DataError(f"{json_path}: 'camera_angle_x' is {angle}; it must be in (0, pi).")
+    if not _is_number(angle):
+        raise DataError(
+            f"{json_path}: 'camera_angle_x' (the horizontal field of view in radians, a "
+            f"number) is missing or invalid: {_short(angle)}."
+        )
+    if not 0 < angle < math.pi:  # Also false for NaN.
+        raise DataError(
+            f"{json_path}: 'camera_angle_x' is {_short(angle)}; it must be in (0, pi) radians."
+        )
     frames = meta.get("frames")
     if not isinstance(frames, list) or not frames:
         raise DataError(f"{json_path}: 'frames' must be a non-empty list.")
 
-    images, poses, names = [], [], []
+    images, poses, names, channels = [], [], [], []
     for index, frame in enumerate(frames):
         file_path, pose = _frame_pose(frame, index, json_path)
-        image_path = root / (file_path if file_path.endswith(".png") else file_path + ".png")
-        image = _read_rgba(image_path)
+        image_path = _frame_image_path(root, file_path)
+        image, image_channels = _read_image(image_path, f"frame {index} of {json_path}")
         if images and image.shape != images[0].shape:
             raise DataError(
                 f"{image_path} is {image.shape[1]}x{image.shape[0]} but {names[0]} is "
                 f"{images[0].shape[1]}x{images[0].shape[0]}; all images must be one size."
             )
+        if channels and image_channels != channels[0]:
+            kinds = {3: "RGB", 4: "RGBA"}
+            raise DataError(
+                f"{image_path} is {kinds[image_channels]} but {names[0]} is "
+                f"{kinds[channels[0]]}; a split's images must all have alpha or all lack it."
+            )
         images.append(image)
         poses.append(pose)
         names.append(str(image_path))
+        channels.append(image_channels)
 
     rgba = np.stack(images)
     alpha = rgba[..., 3:]
@@ -158,8 +326,13 @@ def load_blender(
             f"--factor={factor} does not divide the image size {width}x{height} of {root}."
         )
     rgb = downsample(rgb, factor)
-    focal = 0.5 * width / math.tan(0.5 * angle) / factor
-    return SceneSplit(rgb.astype(np.float32), np.stack(poses), float(focal), tuple(names))
+    half_tan = math.tan(0.5 * angle)  # 0 when the angle underflows.
+    focal = 0.5 * width / half_tan / factor if half_tan > 0 else math.inf
+    if not (_fits_float32(focal) and focal > 0):
+        raise DataError(f"{json_path}: 'camera_angle_x' {angle} gives focal length {focal}.")
+    return SceneSplit(
+        rgb.astype(np.float32), np.stack(poses), float(focal), tuple(names), None, channels[0]
+    )
 
 
 def _normalize(v: np.ndarray) -> np.ndarray:
@@ -209,8 +382,90 @@ def spherify_poses(poses: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, n
 
 
 def _image_files(folder: pathlib.Path) -> list[pathlib.Path]:
-    suffixes = {".png", ".jpg", ".jpeg"}
-    return sorted(p for p in folder.iterdir() if p.suffix.lower() in suffixes)
+    try:
+        return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    except OSError as e:
+        raise DataError(f"Cannot list {folder} ({_reason(e)}); check its permissions.") from None
+
+
+def _read_poses_bounds(path: pathlib.Path) -> np.ndarray:
+    """poses_bounds.npy -> [N, 17] float64, checked for shape, type and finiteness."""
+    if _path_kind(path) != "file":
+        hint = ""
+        if _path_kind(path.parent / "transforms_train.json") == "file":
+            hint = (
+                " The folder holds transforms_train.json: a Blender scene? Use --dataset=blender."
+            )
+        raise DataError(f"Missing {path}: an LLFF scene holds poses_bounds.npy and images.{hint}")
+    try:
+        raw = np.load(path)
+    except Exception as e:  # numpy raises ValueError, EOFError, OSError, UnpicklingError ...
+        raise DataError(f"Cannot read {path} ({_reason(e)}); is it truncated?") from None
+    expected = (
+        "expected [num_images, 17] finite numbers (a 3x5 pose-and-intrinsics matrix and "
+        "near/far bounds per image)"
+    )
+    if not isinstance(raw, np.ndarray) or raw.dtype.kind not in "fiu":
+        kind = raw.dtype if isinstance(raw, np.ndarray) else type(raw).__name__
+        raise DataError(f"{path} holds {kind} values; {expected}.")
+    if raw.ndim != 2 or raw.shape[1] != 17 or raw.shape[0] == 0:
+        raise DataError(f"{path} has shape {raw.shape}; {expected}.")
+    raw = raw.astype(np.float64)
+    if not np.all(np.isfinite(raw)):
+        rows = sorted(set(np.nonzero(~np.isfinite(raw))[0].tolist()))
+        raise DataError(f"{path} has non-finite values in rows {rows[:10]}; {expected}.")
+    return raw
+
+
+def _llff_poses(raw: np.ndarray, path: pathlib.Path, files: list[pathlib.Path]) -> np.ndarray:
+    """[N, 17] poses_bounds rows -> [N, 4, 4] OpenGL camera-to-worlds, each row checked."""
+    matrices = raw[:, :15].reshape(-1, 3, 5)
+    # LLFF columns are [down, right, backwards]; OpenGL wants [right, up, backwards].
+    rotation = np.stack([matrices[:, :, 1], -matrices[:, :, 0], matrices[:, :, 2]], axis=-1)
+    poses = np.tile(np.eye(4), (len(raw), 1, 1))
+    poses[:, :3, :3] = rotation
+    poses[:, :3, 3] = matrices[:, :, 3]
+    for row, (pose, file) in enumerate(zip(poses, files, strict=True)):
+        where = f"{path}: row {row} (the pose of {file.name})"
+        check_pose(pose, where)
+        height, width, focal = matrices[row, :, 4]
+        if min(height, width, focal) <= 0:
+            raise DataError(
+                f"{where} has image height {height}, width {width} and focal {focal}; all "
+                "must be positive (column 4 of its 3x5 matrix)."
+            )
+        near, far = raw[row, 15:17]
+        if not 0 < near < far:
+            raise DataError(
+                f"{where} has bounds near={near}, far={far}; they must satisfy 0 < near < far "
+                "(the last two numbers of the row)."
+            )
+    return poses
+
+
+def _check_view_directions(poses: np.ndarray, path: pathlib.Path, spherify: bool) -> None:
+    """Refuses poses whose recentring (or spherifying) frame is undefined.
+
+    poses: [N, 4, 4]. Recentring needs a non-zero mean view axis not parallel to the
+    mean up axis; spherifying needs view axes that are not all parallel.
+    """
+    count = len(poses)
+    backward, up = poses[:, :3, 2], poses[:, :3, 1]
+    if spherify:
+        projector_sum = count * np.eye(3) - backward.T @ backward
+        if np.linalg.cond(projector_sum) > 1e8:
+            raise DataError(
+                f"--spherify needs cameras looking in different directions, but all poses in "
+                f"{path} look the same way: a forward-facing capture? Drop --spherify."
+            )
+    else:
+        mean_backward, mean_up = backward.mean(0), up.mean(0)
+        if np.linalg.norm(np.cross(mean_up, mean_backward)) < 1e-6:
+            raise DataError(
+                f"The cameras of {path} have no mean viewing direction (or it is parallel to "
+                "their mean up axis), so they cannot be recentred: a 360-degree capture? Try "
+                "--spherify."
+            )
 
 
 def load_llff(
@@ -232,25 +487,19 @@ def load_llff(
       area averaging when that folder is absent.
     """
     root = pathlib.Path(data_dir)
-    if not root.is_dir():
-        raise DataError(f"Data folder {root} does not exist or is not a folder; check --data_dir.")
+    if _path_kind(root) == "missing":
+        raise DataError(f"Data folder {root} does not exist; check --data_dir.")
+    if _path_kind(root) != "folder":
+        raise DataError(f"--data_dir {root} is a file; it must be the scene's folder.")
+    if split not in SPLITS:
+        raise DataError(f"Unknown split {split!r}; use one of {SPLITS}.")
     poses_path = root / "poses_bounds.npy"
-    if not poses_path.is_file():
-        raise DataError(f"Missing {poses_path}: an LLFF scene holds poses_bounds.npy and images.")
-    try:
-        raw = np.load(poses_path)
-    except Exception as e:  # numpy raises ValueError, EOFError, OSError, ...
-        raise DataError(f"Cannot read {poses_path} ({e}); is it truncated?") from None
-    if raw.ndim != 2 or raw.shape[1] != 17 or not np.all(np.isfinite(raw)):
-        raise DataError(
-            f"{poses_path} has shape {raw.shape}; expected [num_images, 17] finite values "
-            "(a 3x5 pose-and-intrinsics matrix and near/far bounds per image)."
-        )
+    raw = _read_poses_bounds(poses_path)
     folder = root / f"images_{factor}"
     downsample_by = 1
-    if not folder.is_dir():
+    if _path_kind(folder) != "folder":
         folder, downsample_by = root / "images", factor
-        if not folder.is_dir():
+        if _path_kind(folder) != "folder":
             raise DataError(f"Neither {root}/images_{factor} nor {folder} exists; check --factor.")
     files = _image_files(folder)
     if len(files) != raw.shape[0]:
@@ -258,41 +507,59 @@ def load_llff(
             f"{folder} holds {len(files)} images but {poses_path} has {raw.shape[0]} poses; "
             "they must match one to one (sorted by file name)."
         )
+    poses = _llff_poses(raw, poses_path, files)
     images = []
     for path in files:
-        rgba = _read_rgba(path)
+        rgba, _ = _read_image(path, f"the image folder {folder}")
         if images and rgba.shape[:2] != images[0].shape[:2]:
-            raise DataError(f"{path} is {rgba.shape[1]}x{rgba.shape[0]}; all images must match.")
+            raise DataError(
+                f"{path} is {rgba.shape[1]}x{rgba.shape[0]} but {files[0]} is "
+                f"{images[0].shape[1]}x{images[0].shape[0]}; all images must match."
+            )
         images.append(rgba[..., :3])
     images = np.stack(images)
     if images.shape[1] % downsample_by or images.shape[2] % downsample_by:
         raise DataError(f"--factor={factor} does not divide the size of the images in {folder}.")
     images = downsample(images, downsample_by)
 
-    matrices = raw[:, :15].reshape(-1, 3, 5)
-    full_height, full_width, full_focal = matrices[0, :, 4]
-    focal = float(full_focal * images.shape[2] / full_width)
-    # LLFF columns are [down, right, backwards]; OpenGL wants [right, up, backwards].
-    rotation = np.stack([matrices[:, :, 1], -matrices[:, :, 0], matrices[:, :, 2]], axis=-1)
-    poses = np.tile(np.eye(4), (len(raw), 1, 1))
-    poses[:, :3, :3] = rotation
-    poses[:, :3, 3] = matrices[:, :, 3]
+    full_height, full_width, full_focal = raw[0, 4:15:5]
+    image_height, image_width = images.shape[1:3]
+    # Images of another scene or rotated ones would silently get a wrong focal length.
+    if abs(image_width * full_height / full_width - image_height) > max(1.0, 0.01 * image_height):
+        raise DataError(
+            f"The images in {folder} are {image_width}x{image_height} but {poses_path} says "
+            f"the capture is {full_width:g}x{full_height:g}: the aspect ratios differ. Are the "
+            "images rotated, or from another scene?"
+        )
+    with np.errstate(over="ignore"):
+        focal = float(full_focal * image_width / full_width)
+    if not _fits_float32(focal):
+        raise DataError(f"{poses_path}: focal {full_focal:g} is too large for float32 rays.")
     bounds = raw[:, 15:17].copy()
-    scale = 1.0 / (bounds.min() * bd_factor)
-    poses[:, :3, 3] *= scale
-    bounds *= scale
-    if spherify:
-        poses, bounds = spherify_poses(poses, bounds)
-    else:
-        poses = recenter_poses(poses)
+    _check_view_directions(poses, poses_path, spherify)
+    try:
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):  # Checked below.
+            scale = 1.0 / (bounds.min() * bd_factor)
+            poses[:, :3, 3] *= scale
+            bounds *= scale
+            if spherify:
+                poses, bounds = spherify_poses(poses, bounds)
+            else:
+                poses = recenter_poses(poses)
+            poses, bounds = poses.astype(np.float32), bounds.astype(np.float32)
+    except np.linalg.LinAlgError:
+        poses = np.full_like(poses, np.nan)
+    if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(bounds))):
+        raise DataError(
+            f"Recentring the poses of {poses_path} gave non-finite values: they are degenerate "
+            "(e.g. --spherify on cameras in one plane around the centre)."
+        )
 
     test_index = np.arange(len(raw))[::hold_every] if hold_every > 0 else np.array([], int)
     if split == "train":
         index = np.setdiff1d(np.arange(len(raw)), test_index)
-    elif split in ("test", "val"):
-        index = test_index
     else:
-        raise DataError(f"Unknown split {split!r}; use one of {SPLITS}.")
+        index = test_index
     if len(index) == 0:
         raise DataError(f"The {split} split of {root} is empty; check --llff_hold.")
     return SceneSplit(
@@ -301,6 +568,7 @@ def load_llff(
         focal,
         tuple(str(files[i]) for i in index),
         bounds[index].astype(np.float32),
+        3,
     )
 
 
