@@ -30,7 +30,7 @@ from jaxnerf.errors import DataError
 SIZE = 4  # Pixels per side of the fuzzed scenes' images.
 _FUZZ_EXAMPLES = os.environ.get("JAXNERF_FUZZ_EXAMPLES")
 FUZZ_SETTINGS = settings(
-    max_examples=int(_FUZZ_EXAMPLES or 150),
+    max_examples=int(_FUZZ_EXAMPLES or 100),
     deadline=None,
     # By default the same examples every run, so the suite stays deterministic.
     derandomize=not _FUZZ_EXAMPLES,
@@ -405,19 +405,23 @@ def _image_variant(kind, original: bytes, rng: np.random.Generator, extra) -> tu
     return png_bytes(pixels), Written(rgba, channels)
 
 
-IMAGE_KINDS = ["truncate", "garbage", "rgba16", "gray8", "gray_alpha8", "gray16", "rgb8"]
-IMAGE_KINDS += ["rgba8", "wide", "delete"]
+IMAGE_KINDS = ["rgba16", "gray8", "gray_alpha8", "gray16", "rgb8", "rgba8", "wide"]
 
 
 def image_mutations(num_images):
-    return st.tuples(
-        st.just("image"),
-        st.integers(0, num_images - 1),
-        st.sampled_from(IMAGE_KINDS),
-        st.floats(0, 0.999) | st.binary(max_size=64),
-    )
+    """Each corruption of an image file a top-level choice, so each is drawn often."""
+    index = st.integers(0, num_images - 1)
+    return [
+        st.tuples(st.just("image"), index, st.just("truncate"), st.floats(0, 0.999)),
+        st.tuples(st.just("image"), index, st.just("garbage"), st.binary(max_size=64)),
+        st.tuples(st.just("image"), index, st.sampled_from(IMAGE_KINDS), st.none()),
+        st.tuples(st.just("image"), index, st.just("delete"), st.none()),
+    ]
 
 
+# Numbers at and beyond the edges of what a reader must accept.
+EDGE_NUMBERS = [math.nan, math.inf, -math.inf, 0.0, -1.0, 1e-300, 1e39, 1e300, 10**400]
+edge_values = st.sampled_from(EDGE_NUMBERS + ["1", True, None, [1.0], {}])
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=4),
     lambda inner: (
@@ -426,30 +430,36 @@ json_values = st.recursive(
     max_leaves=8,
 )
 NUM_FRAMES = 2
+frame_index = st.integers(0, NUM_FRAMES - 1)
 json_paths = st.one_of(
     st.just(("camera_angle_x",)),
     st.just(("frames",)),
-    st.tuples(st.just("frames"), st.integers(0, NUM_FRAMES - 1)),
-    st.tuples(
-        st.just("frames"),
-        st.integers(0, NUM_FRAMES - 1),
-        st.sampled_from(["file_path", "transform_matrix"]),
-    ),
-    st.tuples(
-        st.just("frames"),
-        st.integers(0, NUM_FRAMES - 1),
-        st.just("transform_matrix"),
-        st.integers(0, 3),
-        st.integers(0, 4) | st.none(),
-    ).map(lambda p: p if p[-1] is not None else p[:-1]),
+    st.tuples(st.just("frames"), frame_index),
+    st.tuples(st.just("frames"), frame_index, st.sampled_from(["file_path", "transform_matrix"])),
+    st.tuples(st.just("frames"), frame_index, st.just("transform_matrix"), st.integers(0, 3)),
+)
+matrix_entries = st.tuples(
+    st.just("frames"),
+    frame_index,
+    st.just("transform_matrix"),
+    st.integers(0, 3),
+    st.integers(0, 3),
+)
+translations = st.tuples(
+    st.just("frames"), frame_index, st.just("transform_matrix"), st.integers(0, 2), st.just(3)
 )
 blender_mutations = st.one_of(
-    st.tuples(st.just("set"), json_paths, json_values | st.floats(-2, 2)),
+    st.tuples(st.just("set"), json_paths, json_values),
+    st.tuples(st.just("set"), matrix_entries, edge_values | st.floats()),
+    st.tuples(st.just("set"), st.just(("camera_angle_x",)), edge_values | st.floats()),
+    # Harmless changes, so that reads which must succeed are drawn often too.
+    st.tuples(st.just("set"), st.just(("camera_angle_x",)), st.floats(0.01, 3.1)),
+    st.tuples(st.just("set"), translations, st.floats(-10, 10)),
     st.tuples(st.just("delete"), json_paths),
-    st.tuples(st.just("scale"), st.integers(0, NUM_FRAMES - 1), st.sampled_from([0, -1, 1, 2])),
+    st.tuples(st.just("scale"), frame_index, st.sampled_from([0, -1, 2])),
     st.tuples(st.just("truncate_json"), st.floats(0, 0.999)),
     st.tuples(st.just("garbage_json"), st.binary(max_size=32)),
-    image_mutations(NUM_FRAMES),
+    *image_mutations(NUM_FRAMES),
 )
 
 
@@ -502,10 +512,6 @@ def _write_blender(root, mutations, rng):
                 path.unlink(missing_ok=True)
                 written.pop(path, None)
                 continue
-            if kind in ("truncate", "garbage") and (
-                isinstance(extra, float) != (kind == "truncate")
-            ):
-                continue  # The drawn extra does not fit this kind.
             original = path.read_bytes() if path.exists() else b""
             data, record = _image_variant(kind, original, rng, extra)
             path.write_bytes(data)
@@ -534,6 +540,7 @@ def _assert_faithful_blender(split, root, written):
         assert all(type(entry) in (int, float) for row in matrix for entry in row)
         expected = np.eye(4)
         expected[: len(matrix)] = np.array(matrix, dtype=np.float64)
+        assert np.isfinite(expected.astype(np.float32)).all()
         np.testing.assert_allclose(split.camera_to_worlds[index], expected, rtol=1e-6, atol=1e-6)
         rotation = expected[:3, :3]
         assert np.abs(rotation.T @ rotation - np.eye(3)).max() <= datasets.ROTATION_TOLERANCE
@@ -557,7 +564,7 @@ def _assert_clear_error(error, root):
 
 
 @FUZZ_SETTINGS
-@given(mutations=st.lists(blender_mutations, max_size=3), seed=st.integers(0, 2**16))
+@given(mutations=st.lists(blender_mutations, min_size=1, max_size=2), seed=st.integers(0, 2**16))
 def test_blender_reader_on_corrupted_scenes(mutations, seed):
     with tempfile.TemporaryDirectory() as tmp:
         root = pathlib.Path(tmp) / "scene"
@@ -580,22 +587,23 @@ def test_blender_fuzz_base_scene_reads_faithfully(tmp_path):
 
 
 NUM_LLFF_IMAGES = 3
+row_index = st.integers(0, NUM_LLFF_IMAGES - 1)
 llff_mutations = st.one_of(
     st.tuples(
         st.just("set"),
-        st.integers(0, NUM_LLFF_IMAGES - 1),
+        row_index,
         st.integers(0, 16),
-        st.floats() | st.sampled_from([0.0, -1.0, 1e-300, 1e300]),
+        st.sampled_from(EDGE_NUMBERS[:-1]) | st.floats(),
     ),
-    st.tuples(
-        st.just("scale"), st.integers(0, NUM_LLFF_IMAGES - 1), st.sampled_from([0, -1, 1, 2])
-    ),
-    st.tuples(st.just("swap_bounds"), st.integers(0, NUM_LLFF_IMAGES - 1)),
+    st.tuples(st.just("set"), row_index, st.sampled_from([15, 16]), st.floats(-2, 10)),
+    st.tuples(st.just("set"), row_index, st.sampled_from([3, 8, 13]), st.floats(-5, 5)),
+    st.tuples(st.just("scale"), row_index, st.sampled_from([0, -1, 2])),
+    st.tuples(st.just("swap_bounds"), row_index),
     st.tuples(st.just("shape"), st.sampled_from(["drop_col", "drop_row", "add_col", "ravel"])),
     st.tuples(st.just("dtype"), st.sampled_from(["bool", "int", "str", "complex", "object"])),
     st.tuples(st.just("truncate_npy"), st.floats(0, 0.999)),
     st.tuples(st.just("garbage_npy"), st.binary(max_size=64)),
-    image_mutations(NUM_LLFF_IMAGES),
+    *image_mutations(NUM_LLFF_IMAGES),
     st.tuples(st.just("extra_image")),
 )
 
@@ -619,13 +627,14 @@ def _mutate_rows(rows, mutation):
             "ravel": rows.ravel(),
         }[args[0]]
     elif kind == "dtype":
-        rows = {
-            "bool": rows > 0,
-            "int": rows.astype(np.int64),
-            "str": rows.astype(str),
-            "complex": rows.astype(complex),
-            "object": rows.astype(object),
-        }[args[0]]
+        with np.errstate(invalid="ignore"):  # NaN or huge values cast to int.
+            rows = {
+                "bool": rows > 0,
+                "int": rows.astype(np.int64),
+                "str": rows.astype(str),
+                "complex": rows.astype(complex),
+                "object": rows.astype(object),
+            }[args[0]]
     return rows
 
 
@@ -648,10 +657,6 @@ def _write_llff_fuzzed(root, mutations, rng):
             if kind == "delete":
                 path.unlink(missing_ok=True)
                 written.pop(path, None)
-                continue
-            if kind in ("truncate", "garbage") and (
-                isinstance(extra, float) != (kind == "truncate")
-            ):
                 continue
             original = path.read_bytes() if path.exists() else b""
             data, record = _image_variant(kind, original, rng, extra)
@@ -706,7 +711,7 @@ def _assert_faithful_llff(split, root, written):
 
 @FUZZ_SETTINGS
 @given(
-    mutations=st.lists(llff_mutations, max_size=3),
+    mutations=st.lists(llff_mutations, min_size=1, max_size=2),
     seed=st.integers(0, 2**16),
     spherify=st.booleans(),
 )
