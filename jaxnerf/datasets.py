@@ -549,10 +549,11 @@ def load_llff(
             poses, bounds = poses.astype(np.float32), bounds.astype(np.float32)
     except np.linalg.LinAlgError:
         poses = np.full_like(poses, np.nan)
-    if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(bounds))):
+    if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(bounds)) and np.all(bounds > 0)):
         raise DataError(
-            f"Recentring the poses of {poses_path} gave non-finite values: they are degenerate "
-            "(e.g. --spherify on cameras in one plane around the centre)."
+            f"Recentring the poses of {poses_path} gave non-finite values or zero bounds: the "
+            "poses or bounds are degenerate (e.g. --spherify on cameras in one plane around "
+            "the centre, or near bounds vanishingly small next to the far ones)."
         )
 
     test_index = np.arange(len(raw))[::hold_every] if hold_every > 0 else np.array([], int)

@@ -21,7 +21,7 @@ import zlib
 import imageio.v3 as iio
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
 from jaxnerf import datasets, scene
@@ -710,6 +710,8 @@ def _assert_faithful_llff(split, root, written):
 
 
 @FUZZ_SETTINGS
+# Found by a longer search: the near bound underflowed to 0 in float32 after spherify.
+@example(mutations=[("set", 1, 15, 3.6563558702296246e-77)], seed=0, spherify=True)
 @given(
     mutations=st.lists(llff_mutations, min_size=1, max_size=2),
     seed=st.integers(0, 2**16),
