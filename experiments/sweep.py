@@ -109,6 +109,9 @@ NOT_HASHED = frozenset(
         "chunk",
         "eval_at_end",
         "eval_max_images",
+        "coordinator_address",
+        "num_processes",
+        "process_id",
     }
 )
 

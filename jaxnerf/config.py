@@ -28,6 +28,11 @@ SAFE_TO_CHANGE_ON_RESUME = frozenset(
         "eval_at_end",
         "eval_max_images",
         "max_nonfinite_steps",
+        # Where the processes meet, not what they compute: the global batch is the
+        # same whatever the process count (see jaxnerf/parallel.py).
+        "coordinator_address",
+        "num_processes",
+        "process_id",
     }
 )
 
@@ -93,6 +98,14 @@ class Config:
     chunk: int = _field(4096, "Rays per rendering chunk at evaluation.")
     eval_at_end: bool = _field(False, "Evaluate on the test split when training ends.")
     eval_max_images: int = _field(0, "Test images evaluated by eval_at_end (0: all).")
+    # Several hosts (see README, "Several devices and hosts").
+    coordinator_address: str = _field(
+        "",
+        "host:port of process 0 for a multi-process run (empty: one process; 'auto': "
+        "detect the cluster, e.g. SLURM or Open MPI).",
+    )
+    num_processes: int = _field(0, "Processes of a multi-process run (0: from the cluster).")
+    process_id: int = _field(-1, "This process's index, 0..num_processes-1 (-1: from the cluster).")
 
     def validate(self) -> Config:
         """Raises ConfigError naming the flag when a value is out of range."""
@@ -146,7 +159,34 @@ class Config:
             raise ConfigError("--lr_init and --lr_final must be positive.")
         if self.density_noise < 0:
             raise ConfigError(f"--density_noise must be >= 0, got {self.density_noise}.")
+        self._validate_processes()
         return self
+
+    def _validate_processes(self) -> None:
+        if self.num_processes < 0 or self.process_id < -1:
+            raise ConfigError(
+                f"--num_processes must be >= 0 and --process_id >= -1 (got {self.num_processes}, "
+                f"{self.process_id}); 0 and -1 mean 'from the cluster environment'."
+            )
+        address = self.coordinator_address
+        if not address and (self.num_processes > 1 or self.process_id > 0):
+            raise ConfigError(
+                "--num_processes/--process_id need --coordinator_address=host:port (the address "
+                "of process 0, the same for every process) or --coordinator_address=auto."
+            )
+        if not address or address == "auto":
+            return
+        host, _, port = address.rpartition(":")
+        if not host or not port.isdigit():
+            raise ConfigError(
+                f"--coordinator_address={address!r} must be host:port (e.g. 10.0.0.1:1234) or auto."
+            )
+        if not 0 <= self.process_id < self.num_processes:
+            raise ConfigError(
+                f"--coordinator_address={address} needs --num_processes >= 1 and --process_id in "
+                f"0..num_processes-1 (got {self.num_processes}, {self.process_id}): one command "
+                "per process, each with its own --process_id."
+            )
 
     @property
     def use_ndc(self) -> bool:

@@ -108,7 +108,11 @@ def _frame_pose(frame: object, index: int, path: pathlib.Path) -> tuple[str, np.
 
 
 def load_blender(
-    data_dir: str | os.PathLike, split: str, factor: int = 1, white_background: bool = True
+    data_dir: str | os.PathLike,
+    split: str,
+    factor: int = 1,
+    white_background: bool = True,
+    image_range: tuple[int, int] | None = None,
 ) -> SceneSplit:
     """Reads one split of a scene in the nerf_synthetic (Blender) layout.
 
@@ -116,6 +120,8 @@ def load_blender(
     split: 'train', 'val' or 'test'.
     factor: integer downsampling factor; must divide the image size.
     white_background: composite RGBA on white (else on black).
+    image_range: (start, stop): read only these frames of the split (a process's
+      share of a multi-host run); None: all.
     """
     root = pathlib.Path(data_dir)
     if not root.exists():
@@ -135,9 +141,12 @@ def load_blender(
     if not isinstance(frames, list) or not frames:
         raise DataError(f"{json_path}: 'frames' must be a non-empty list.")
 
+    selected = range(len(frames))[slice(*image_range)] if image_range else range(len(frames))
     images, poses, names = [], [], []
     for index, frame in enumerate(frames):
         file_path, pose = _frame_pose(frame, index, json_path)
+        if index not in selected:
+            continue
         image_path = root / (file_path if file_path.endswith(".png") else file_path + ".png")
         image = _read_rgba(image_path)
         if images and image.shape != images[0].shape:
@@ -220,6 +229,7 @@ def load_llff(
     hold_every: int = 8,
     spherify: bool = False,
     bd_factor: float = 0.75,
+    image_range: tuple[int, int] | None = None,
 ) -> SceneSplit:
     """Reads one split of a forward-facing LLFF capture (poses_bounds.npy + images).
 
@@ -230,6 +240,8 @@ def load_llff(
 
     factor: images come from images_{factor}/, or from images/ downsampled by
       area averaging when that folder is absent.
+    image_range: (start, stop): read only these images of the split (a process's
+      share of a multi-host run; the poses are still normalised over all); None: all.
     """
     root = pathlib.Path(data_dir)
     if not root.is_dir():
@@ -258,8 +270,11 @@ def load_llff(
             f"{folder} holds {len(files)} images but {poses_path} has {raw.shape[0]} poses; "
             "they must match one to one (sorted by file name)."
         )
+    index = _llff_split_index(len(raw), hold_every, split, root)
+    if image_range:
+        index = index[slice(*image_range)]
     images = []
-    for path in files:
+    for path in (files[i] for i in index):
         rgba = _read_rgba(path)
         if images and rgba.shape[:2] != images[0].shape[:2]:
             raise DataError(f"{path} is {rgba.shape[1]}x{rgba.shape[0]}; all images must match.")
@@ -285,18 +300,8 @@ def load_llff(
         poses, bounds = spherify_poses(poses, bounds)
     else:
         poses = recenter_poses(poses)
-
-    test_index = np.arange(len(raw))[::hold_every] if hold_every > 0 else np.array([], int)
-    if split == "train":
-        index = np.setdiff1d(np.arange(len(raw)), test_index)
-    elif split in ("test", "val"):
-        index = test_index
-    else:
-        raise DataError(f"Unknown split {split!r}; use one of {SPLITS}.")
-    if len(index) == 0:
-        raise DataError(f"The {split} split of {root} is empty; check --llff_hold.")
     return SceneSplit(
-        images[index].astype(np.float32),
+        images.astype(np.float32),
         poses[index].astype(np.float32),
         focal,
         tuple(str(files[i]) for i in index),
@@ -304,11 +309,56 @@ def load_llff(
     )
 
 
-def load_split(config: Config, split: str) -> SceneSplit:
-    """The split of the scene that config names, read by its dataset's reader."""
+def _llff_split_index(
+    num_images: int, hold_every: int, split: str, root: pathlib.Path
+) -> np.ndarray:
+    """Indices of a split's images among all of an LLFF capture's (sorted) images."""
+    test_index = np.arange(num_images)[::hold_every] if hold_every > 0 else np.array([], int)
+    if split == "train":
+        index = np.setdiff1d(np.arange(num_images), test_index)
+    elif split in ("test", "val"):
+        index = test_index
+    else:
+        raise DataError(f"Unknown split {split!r}; use one of {SPLITS}.")
+    if len(index) == 0:
+        raise DataError(f"The {split} split of {root} is empty; check --llff_hold.")
+    return index
+
+
+def load_split(
+    config: Config, split: str, image_range: tuple[int, int] | None = None
+) -> SceneSplit:
+    """The split of the scene that config names, read by its dataset's reader.
+
+    image_range: (start, stop): only these images of the split; None: all.
+    """
     if config.dataset == "llff":
-        return load_llff(config.data_dir, split, config.factor, config.llff_hold, config.spherify)
-    return load_blender(config.data_dir, split, config.factor, config.white_background)
+        return load_llff(
+            config.data_dir, split, config.factor, config.llff_hold, config.spherify,
+            image_range=image_range,
+        )  # fmt: skip
+    return load_blender(
+        config.data_dir, split, config.factor, config.white_background, image_range
+    )
+
+
+def count_images(config: Config, split: str) -> int:
+    """How many images the split holds, without reading them."""
+    root = pathlib.Path(config.data_dir)
+    if not root.is_dir():
+        what = "is a file; it must be the scene's folder" if root.exists() else "does not exist"
+        raise DataError(f"Data folder {root} {what}; check --data_dir.")
+    if config.dataset == "llff":
+        poses_path = root / "poses_bounds.npy"
+        try:
+            num_poses = len(np.load(poses_path))
+        except Exception as e:  # Missing, truncated: the reader says which.
+            raise DataError(f"Cannot read {poses_path} ({e}); check --data_dir.") from None
+        return len(_llff_split_index(num_poses, config.llff_hold, split, root))
+    frames = _read_json(root / f"transforms_{split}.json").get("frames")
+    if not isinstance(frames, list) or not frames:
+        raise DataError(f"{root / f'transforms_{split}.json'}: 'frames' must be a non-empty list.")
+    return len(frames)
 
 
 def camera_rays(

@@ -18,7 +18,7 @@ import imageio.v3 as iio
 import numpy as np
 from absl import app, flags
 
-from jaxnerf import checkpoints, datasets, metrics, model, training
+from jaxnerf import checkpoints, datasets, metrics, model, parallel, training
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
 
@@ -45,12 +45,19 @@ def evaluate(
 
     max_images: evaluate only the first max_images images (0: all).
     out_root: where eval_<split>_<step> goes (default: the run's train_dir).
+
+    Each chunk of rays is split over every device (of every process, in a
+    multi-process run, where all processes call this and process 0 writes).
     """
     split = datasets.load_split(config, split_name)
     count = len(split.names) if max_images <= 0 else min(max_images, len(split.names))
     out_dir = pathlib.Path(out_root or config.train_dir) / f"eval_{split_name}_{step}"
-    out_dir.mkdir(parents=True, exist_ok=True)
+    writes = parallel.is_main_process()
+    if writes:
+        out_dir.mkdir(parents=True, exist_ok=True)
     chunk = chunk or config.chunk
+    mesh = parallel.device_mesh()
+    params = parallel.replicate(params, mesh)
     rows = []
     start = time.perf_counter()
     for i in range(count):
@@ -58,7 +65,7 @@ def evaluate(
             split.height, split.width, split.focal, split.camera_to_worlds[i], config
         )
 
-        rendered = model.render_image(params, rays, config, chunk)
+        rendered = model.render_image(params, rays, config, chunk, mesh)
         truth = split.images[i]
         row = {
             "image": split.names[i],
@@ -66,10 +73,11 @@ def evaluate(
             "ssim": metrics.ssim(rendered["rgb"], truth),
         }
         rows.append(row)
-        iio.imwrite(out_dir / f"rgb_{i:03d}.png", to_uint8(rendered["rgb"]))
-        depth = depth_image(rendered["depth"], rendered["acc"], config.near, config.far)
-        iio.imwrite(out_dir / f"depth_{i:03d}.png", to_uint8(depth))
-        iio.imwrite(out_dir / f"acc_{i:03d}.png", to_uint8(rendered["acc"]))
+        if writes:
+            iio.imwrite(out_dir / f"rgb_{i:03d}.png", to_uint8(rendered["rgb"]))
+            depth = depth_image(rendered["depth"], rendered["acc"], config.near, config.far)
+            iio.imwrite(out_dir / f"depth_{i:03d}.png", to_uint8(depth))
+            iio.imwrite(out_dir / f"acc_{i:03d}.png", to_uint8(rendered["acc"]))
         elapsed = time.perf_counter() - start
         print(
             f"[eval {split_name}] image {i + 1}/{count}  psnr {row['psnr']:.2f}  "
@@ -85,9 +93,10 @@ def evaluate(
         "seconds_per_image": (time.perf_counter() - start) / count,
         "images": rows,
     }
-    tmp = out_dir / "metrics.json.tmp"
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    tmp.replace(out_dir / "metrics.json")
+    if writes:
+        tmp = out_dir / "metrics.json.tmp"
+        tmp.write_text(json.dumps(result, indent=2) + "\n")
+        tmp.replace(out_dir / "metrics.json")
     print(
         f"[eval {split_name}] step {step}: mean PSNR {result['psnr']:.2f} dB, "
         f"mean SSIM {result['ssim']:.4f} over {count} images -> {out_dir}",

@@ -9,8 +9,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 
-from jaxnerf import encoding, rendering, sampling
+from jaxnerf import encoding, parallel, rendering, sampling
 from jaxnerf.config import Config
 from jaxnerf.rays import Rays
 
@@ -150,18 +151,29 @@ def render_rays(
     return [coarse, fine]
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _render_chunk(params: Params, rays: Rays, config: Config) -> rendering.RenderResult:
-    return render_rays(params, None, rays, config, randomized=False)[-1]
+@functools.partial(jax.jit, static_argnames=("config", "mesh"))
+def _render_chunk(
+    params: Params, rays: Rays, config: Config, mesh: Mesh | None = None
+) -> tuple[jnp.ndarray, ...]:
+    result = render_rays(params, None, rays, config, randomized=False)[-1]
+    outputs = (result.rgb, result.depth, result.disparity, result.acc)
+    if mesh is not None:  # Gathered onto every device, so every process holds the image.
+        outputs = parallel.constrain_replicated(outputs, mesh)
+    return outputs
 
 
-def render_image(params: Params, rays: Rays, config: Config, chunk: int) -> dict[str, np.ndarray]:
+def render_image(
+    params: Params, rays: Rays, config: Config, chunk: int, mesh: Mesh | None = None
+) -> dict[str, np.ndarray]:
     """Renders rays of any leading shape deterministically, chunk rays at a time.
 
     Every chunk has the same shape (the last is padded), so the renderer compiles
     once per chunk size, whatever the image size or count.
 
-    rays: Rays with leading shape [...] (e.g. [height, width]).
+    rays: Rays with leading shape [...] (e.g. [height, width]), the same on every
+      process.
+    mesh: None: render on the default device. Else each chunk is split along rays
+      over the mesh's devices (chunk must divide by their count) and gathered.
     Returns: {"rgb": [..., 3], "depth": [...], "disparity": [...], "acc": [...]}
       numpy float32 arrays of the final (fine, or coarse when there is none) pass.
     """
@@ -173,10 +185,14 @@ def render_image(params: Params, rays: Rays, config: Config, chunk: int) -> dict
         flat = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], padding, 0)]), flat)
     outputs = []
     compile_config = config.for_compile()
+    if mesh is not None:
+        parallel.check_divides("chunk", chunk, mesh)
+        params = parallel.replicate(params, mesh)
     for start in range(0, num_rays + padding, chunk):
         piece = Rays(*(x[start : start + chunk] for x in flat))
-        result = _render_chunk(params, piece, compile_config)
-        outputs.append(jax.device_get((result.rgb, result.depth, result.disparity, result.acc)))
+        if mesh is not None:
+            piece = parallel.shard_rows(piece, mesh)
+        outputs.append(jax.device_get(_render_chunk(params, piece, compile_config, mesh)))
     rgb, depth, disparity, acc = (
         np.concatenate(parts)[:num_rays] for parts in zip(*outputs, strict=True)
     )

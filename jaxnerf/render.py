@@ -18,7 +18,7 @@ import imageio.v3 as iio
 import numpy as np
 from absl import app, flags
 
-from jaxnerf import camera_paths, datasets, model
+from jaxnerf import camera_paths, datasets, model, parallel
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.eval import restore_run, to_uint8
@@ -73,10 +73,12 @@ def render_path(
     # Depth is shown between the sampling bounds (NDC 0..1 for forward-facing scenes).
     near, far = config.near, config.far
     videos = {"rgb": [], "depth": [], "acc": []}
+    mesh = parallel.device_mesh()  # Each frame's chunks are split over the devices.
+    params = parallel.replicate(params, mesh)
     start = time.perf_counter()
     for i, pose in enumerate(poses):
         rays = datasets.camera_rays(split.height, split.width, split.focal, pose, config)
-        out = model.render_image(params, rays, config, chunk or config.chunk)
+        out = model.render_image(params, rays, config, chunk or config.chunk, mesh)
         depth = colorize((out["depth"] - near) / (far - near)) * out["acc"][..., None]
         frames = {"rgb": out["rgb"], "depth": depth, "acc": out["acc"]}
         for key, frame in frames.items():

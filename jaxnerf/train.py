@@ -7,6 +7,10 @@
 A train_dir that already holds checkpoints is resumed from the newest one; since the
 randomness of step k depends only on (seed, k), the resumed run equals an
 uninterrupted one. Progress goes to stdout and train_dir/metrics.jsonl.
+
+Every device is used, the batch split along rays (jaxnerf/parallel.py);
+--coordinator_address, --num_processes and --process_id join several processes
+(hosts) into one run, in which process 0 alone prints and writes logs.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import time
 import jax
 from absl import app, flags, logging
 
-from jaxnerf import checkpoints, datasets, scene, training
+from jaxnerf import checkpoints, parallel, scene, training
 from jaxnerf import config as config_lib
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, TrainingError, run_main
@@ -33,6 +37,13 @@ def resolve_config() -> Config:
     """The run's config: flags, the demo preset without --data_dir, a fresh train_dir."""
     preset = None if flags.FLAGS.data_dir else config_lib.DEMO_PRESET
     config = config_lib.config_from_flags(preset)
+    parallel.initialize(config)
+    parallel.quiet_unless_main_process()
+    if jax.process_count() > 1 and not config.train_dir:
+        raise ConfigError(
+            "--train_dir is required with several processes: they share one run folder "
+            "(on a file system every host sees), and each would otherwise pick its own."
+        )
     if not config.data_dir:
         data_dir = scene.builtin_scene_dir()
         print(f"No --data_dir: using the built-in scene at {data_dir} with the demo preset.")
@@ -91,18 +102,21 @@ def train(config: Config, until_step: int | None = None) -> training.TrainState:
     config_path = train_dir / "config.json"
     if config_path.exists():
         check_resume_config(config, config_path)
-    config.save(config_path)
+    if parallel.is_main_process():
+        config.save(config_path)
 
-    split = datasets.load_split(config, "train")
-    rays, pixels = datasets.split_rays(split, config)
-    all_rays, all_pixels = training.device_rays(rays, pixels)
+    # The batch is split over every device of every process (one code path for one).
+    mesh = parallel.device_mesh()
+    parallel.check_divides("batch_size", config.batch_size, mesh)
+    all_rays, all_pixels, layout, split = parallel.load_train_rays(config, mesh)
     print(
-        f"Training on {len(split.names)} images of {split.width}x{split.height} "
-        f"({all_pixels.shape[0]} rays) from {config.data_dir}; jax devices: {jax.devices()}"
+        f"Training on {layout.num_rays // layout.rays_per_image} images of {split.width}x"
+        f"{split.height} ({layout.num_rays} rays) from {config.data_dir} on "
+        f"{parallel.describe(mesh)}, {config.batch_size // mesh.size} rays per device and step"
     )
 
     checkpointer = checkpoints.Checkpointer(train_dir, config.keep_checkpoints)
-    state = training.init_state(config)
+    state = parallel.replicate(training.init_state(config), mesh)
     if checkpointer.latest_step() is not None:
         state = checkpointer.restore(state)
         print(f"Resumed from {checkpointer.directory}/{int(state.step)}")
@@ -115,14 +129,15 @@ def train(config: Config, until_step: int | None = None) -> training.TrainState:
     nonfinite_in_a_row = 0
     try:
         while step < last_step:
-            if stop.signal_name:
+            if parallel.any_process(stop.signal_name is not None):
                 checkpointer.save(state)
+                reason = stop.signal_name or "A stop signal to another process"
                 print(
-                    f"{stop.signal_name}: saved step {step} to {checkpointer.directory}. "
+                    f"{reason}: saved step {step} to {checkpointer.directory}. "
                     f"Resume with the same command (--train_dir={train_dir})."
                 )
                 sys.exit(130)
-            state, stats = training.train_step(state, all_rays, all_pixels, compile_config)
+            state, stats = training.train_step(state, all_rays, all_pixels, compile_config, layout)
             step += 1
             if not bool(stats["finite"]):
                 nonfinite_in_a_row += 1
@@ -149,8 +164,9 @@ def train(config: Config, until_step: int | None = None) -> training.TrainState:
                 steps_per_sec = window_steps / elapsed if window_steps else float("nan")
                 row = {k: float(v) for k, v in stats.items()}
                 row.update(step=step, rays_per_sec=steps_per_sec * config.batch_size)
-                with open(log_path, "a") as f:
-                    f.write(json.dumps(row) + "\n")
+                if parallel.is_main_process():
+                    with open(log_path, "a") as f:
+                        f.write(json.dumps(row) + "\n")
                 eta = "?"
                 if math.isfinite(steps_per_sec):
                     eta = datetime.timedelta(seconds=int((last_step - step) / steps_per_sec))

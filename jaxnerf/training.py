@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxnerf import model
+from jaxnerf import model, parallel
 from jaxnerf import rays as rays_lib
 from jaxnerf.config import Config
 from jaxnerf.metrics import mse_to_psnr
@@ -69,22 +69,36 @@ def loss_fn(
     return sum(mses), stats
 
 
-@functools.partial(jax.jit, static_argnames=("config",), donate_argnames=("state",))
+@functools.partial(
+    jax.jit, static_argnames=("config", "layout"), donate_argnames=("state",)
+)  # fmt: skip
 def train_step(
-    state: TrainState, all_rays: rays_lib.Rays, all_pixels: jnp.ndarray, config: Config
+    state: TrainState,
+    all_rays: rays_lib.Rays,
+    all_pixels: jnp.ndarray,
+    config: Config,
+    layout: parallel.RayLayout | None = None,
 ) -> tuple[TrainState, dict[str, jnp.ndarray]]:
     """One Adam step on batch_size rays drawn at random from all training rays.
 
-    all_rays: Rays with leading shape [num_rays], every training ray.
-    all_pixels: [num_rays, 3] float32, their colours.
+    all_rays: Rays with leading shape [num_rays], every training ray (or, with a
+      layout, the ray store [slots] split over the layout's devices).
+    all_pixels: [num_rays, 3] (or [slots, 3]) float32, their colours.
+    layout: None: one device, everything on it. Else the store's layout
+      (parallel.load_train_rays): the batch is split along rays over the mesh, the
+      state is replicated; the batch drawn is the same whatever the device count.
     Returns: the next state and {"loss", "psnr", "mse", "mse_coarse", "acc", "lr",
       "finite"}; a step whose loss or gradients are not finite changes no parameter.
     """
     batch_key, render_key = jax.random.split(step_key(config, state.step))
-    index = jax.random.randint(batch_key, (config.batch_size,), 0, all_pixels.shape[0])
-    rays = jax.tree.map(lambda x: x[index], all_rays)
+    num_rays = all_pixels.shape[0] if layout is None else layout.num_rays
+    index = jax.random.randint(batch_key, (config.batch_size,), 0, num_rays)
+    if layout is None:
+        rays, pixels = jax.tree.map(lambda x: x[index], all_rays), all_pixels[index]
+    else:
+        rays, pixels = parallel.gather_batch(all_rays, all_pixels, index, layout)
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-        state.params, render_key, rays, all_pixels[index], config
+        state.params, render_key, rays, pixels, config
     )
     updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
@@ -100,7 +114,10 @@ def train_step(
     )
     stats = dict(stats, loss=loss, psnr=mse_to_psnr(stats["mse"]), finite=finite)
     stats["lr"] = learning_rate(state.step, config)
-    return TrainState(step=state.step + 1, params=params, opt_state=opt_state), stats
+    new_state = TrainState(step=state.step + 1, params=params, opt_state=opt_state)
+    if layout is not None:
+        new_state, stats = parallel.constrain_replicated((new_state, stats), layout.mesh)
+    return new_state, stats
 
 
 def device_rays(rays: rays_lib.Rays, pixels: np.ndarray) -> tuple[rays_lib.Rays, jnp.ndarray]:

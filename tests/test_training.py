@@ -133,7 +133,7 @@ def test_non_finite_steps_are_skipped_then_stop_training(scene_config, tmp_path,
         rays, pixels = real_split_rays(split, config)
         return rays, np.full_like(pixels, np.nan)
 
-    monkeypatch.setattr(train_lib.datasets, "split_rays", nan_pixels)
+    monkeypatch.setattr(datasets, "split_rays", nan_pixels)
     cfg = dataclasses.replace(
         scene_config,
         train_dir=str(tmp_path),
