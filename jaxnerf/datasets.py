@@ -337,9 +337,7 @@ def load_split(
             config.data_dir, split, config.factor, config.llff_hold, config.spherify,
             image_range=image_range,
         )  # fmt: skip
-    return load_blender(
-        config.data_dir, split, config.factor, config.white_background, image_range
-    )
+    return load_blender(config.data_dir, split, config.factor, config.white_background, image_range)
 
 
 def count_images(config: Config, split: str) -> int:

@@ -194,7 +194,7 @@ def layout_for(
             "processes: each process reads a share of whole images. Use fewer processes."
         )
     starts = image_shares(num_images, num_processes)
-    most_rays = max(b - a for a, b in zip(starts, starts[1:])) * rays_per_image
+    most_rays = max(b - a for a, b in zip(starts[:-1], starts[1:], strict=True)) * rays_per_image
     slots_per_process = math.ceil(most_rays / devices_per_process) * devices_per_process
     offsets = [
         p * slots_per_process - starts[p] * rays_per_image

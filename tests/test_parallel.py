@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 
 from jaxnerf import checkpoints, datasets, model, parallel, scene, training
-from jaxnerf import train as train_lib
 from jaxnerf.config import Config
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -37,7 +36,7 @@ def odd_config(tiny_config, odd_scene):
     )
 
 
-STEPS = 3
+STEPS = 4  # odd_config.max_steps: the plain run is also the two-process run's reference.
 
 
 @pytest.fixture(scope="module")
@@ -55,9 +54,7 @@ def plain_run(odd_config):
 
 def _clean_env(**extra):
     """The environment of a child jax process: CPU, this checkout, no proxies."""
-    env = {
-        k: v for k, v in os.environ.items() if "proxy" not in k.lower() and k != "XLA_FLAGS"
-    }
+    env = {k: v for k, v in os.environ.items() if "proxy" not in k.lower() and k != "XLA_FLAGS"}
     env.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO_ROOT), PYTHONUNBUFFERED="1", **extra)
     return env
 
@@ -230,7 +227,7 @@ def _flags(config: Config) -> list[str]:
     return out
 
 
-def test_two_processes_train_like_one_and_checkpoint_once(odd_config, tmp_path):
+def test_two_processes_train_like_one_and_checkpoint_once(odd_config, plain_run, tmp_path):
     cfg = odd_config
     address = f"127.0.0.1:{_free_port()}"
     run_dir = tmp_path / "two"
@@ -264,18 +261,15 @@ def test_two_processes_train_like_one_and_checkpoint_once(odd_config, tmp_path):
     assert "step 4/4" in texts[0] and "step 4/4" not in texts[1]
     assert "2 process(es)" in texts[0]
 
-    reference = train_lib.train(dataclasses.replace(cfg, train_dir=str(tmp_path / "one")))
     saved = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
     assert saved == [2, 4]
     checkpointer = checkpoints.Checkpointer(run_dir)
     restored = checkpointer.restore(training.init_state(cfg))
     checkpointer.close()
     assert int(restored.step) == 4
-    init = _flat(training.init_state(cfg).params)
-    assert np.abs(_flat(reference.params) - init).max() > 1e-3
-    np.testing.assert_allclose(
-        _flat(restored.params), _flat(reference.params), rtol=1e-4, atol=2e-6
-    )
+    reference = _flat(plain_run["state"].params)
+    assert np.abs(reference - plain_run["init"]).max() > 1e-3
+    np.testing.assert_allclose(_flat(restored.params), reference, rtol=1e-4, atol=2e-6)
     # One writer: each progress row once, one config.
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [2, 4]
