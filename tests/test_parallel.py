@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from jaxnerf import checkpoints, datasets, model, parallel, scene, training
+from jaxnerf import config as config_lib
 from jaxnerf.config import Config
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -76,6 +77,29 @@ def test_one_device_mesh_step_is_the_plain_step_bit_for_bit(odd_config, plain_ru
     assert np.array_equal(_flat(plain.params), _flat(sharded.params))
     assert np.array_equal(_flat(plain.opt_state), _flat(sharded.opt_state))
     assert plain_run["loss"] == float(stats["loss"])
+
+
+@pytest.mark.parametrize(
+    "values, flag",
+    [
+        ({"num_processes": 2, "process_id": 1}, "--coordinator_address"),
+        ({"coordinator_address": "10.0.0.1:1234", "num_processes": 2}, "--process_id"),
+        ({"coordinator_address": "10.0.0.1:1234", "num_processes": 2, "process_id": 2}, "0..num"),
+        ({"coordinator_address": "10.0.0.1", "num_processes": 2, "process_id": 0}, "host:port"),
+    ],
+)
+def test_bad_process_flags_are_refused(values, flag):
+    with pytest.raises(parallel.ConfigError, match=flag):
+        Config(**values).validate()
+
+
+def test_process_flags_neither_recompile_nor_block_a_resume():
+    joined = Config(coordinator_address="10.0.0.1:1234", num_processes=2, process_id=1).validate()
+    Config(coordinator_address="auto").validate()
+    assert joined.for_compile() == Config().for_compile()
+    assert {"coordinator_address", "num_processes", "process_id"} <= (
+        config_lib.SAFE_TO_CHANGE_ON_RESUME
+    )
 
 
 def _stand_in_mesh(processes, devices_per_process):
@@ -261,8 +285,8 @@ def test_two_processes_train_like_one_and_checkpoint_once(odd_config, plain_run,
     assert "step 4/4" in texts[0] and "step 4/4" not in texts[1]
     assert "2 process(es)" in texts[0]
 
-    saved = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
-    assert saved == [2, 4]
+    entries = sorted(p.name for p in (run_dir / "checkpoints").iterdir())
+    assert entries == ["2", "4"]  # No second copy, no half-written temporary left.
     checkpointer = checkpoints.Checkpointer(run_dir)
     restored = checkpointer.restore(training.init_state(cfg))
     checkpointer.close()
