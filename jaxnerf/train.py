@@ -99,15 +99,16 @@ def train(config: Config, until_step: int | None = None) -> training.TrainState:
         train_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ConfigError(f"Cannot create --train_dir {train_dir} ({e}).") from None
+    # The batch is split over every device of every process (one code path for one);
+    # refused before config.json is written, so the fixed command is no "changed config".
+    mesh = parallel.device_mesh()
+    parallel.check_divides("batch_size", config.batch_size, mesh)
     config_path = train_dir / "config.json"
     if config_path.exists():
         check_resume_config(config, config_path)
     if parallel.is_main_process():
         config.save(config_path)
 
-    # The batch is split over every device of every process (one code path for one).
-    mesh = parallel.device_mesh()
-    parallel.check_divides("batch_size", config.batch_size, mesh)
     all_rays, all_pixels, layout, split = parallel.load_train_rays(config, mesh)
     print(
         f"Training on {layout.num_rays // layout.rays_per_image} images of {split.width}x"

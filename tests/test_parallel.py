@@ -167,7 +167,6 @@ import json, sys
 import jax, numpy as np
 from jaxnerf import datasets, model, parallel, training
 from jaxnerf.config import Config
-from jaxnerf.errors import ConfigError
 
 data_cfg = Config(**json.loads(sys.argv[1]))
 cfg, steps = data_cfg.for_compile(), int(sys.argv[3])
@@ -195,10 +194,6 @@ rays = datasets.camera_rays(test.height, test.width, test.focal, test.camera_to_
 image = model.render_image(training.init_state(cfg).params, rays, cfg, data_cfg.chunk, mesh)
 for key in ("rgb", "depth", "acc"):
     out[f"render_{key}"] = image[key]
-try:
-    parallel.check_divides("batch_size", 66, mesh)
-except ConfigError as e:
-    print("REFUSED:", e)
 np.savez(sys.argv[2], **out)
 """
 
@@ -231,8 +226,24 @@ def test_four_devices_train_and_render_like_one(odd_config, plain_run, tmp_path)
     whole = model.render_image(training.init_state(cfg).params, rays, cfg, odd_config.chunk)
     for key in ("rgb", "depth", "acc"):
         np.testing.assert_allclose(out[f"render_{key}"], whole[key], atol=1e-5)
-    assert "--batch_size=66 does not divide by the 4 cpu device(s)" in result.stdout
-    assert "--batch_size=64" in result.stdout
+
+
+def test_train_refuses_a_batch_the_devices_do_not_divide(odd_scene, tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "jaxnerf.train", f"--data_dir={odd_scene}", "--batch_size=66"]
+        + [f"--train_dir={tmp_path / 'run'}"],
+        env=_clean_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO_ROOT,
+    )
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    assert "--batch_size=66 does not divide by the 4 cpu device(s)" in result.stderr
+    assert (
+        "--batch_size=64 or --batch_size=68" in result.stderr
+    )  # Nothing saved: the corrected command starts afresh rather than as a changed config.
+    assert not (tmp_path / "run" / "config.json").exists()
 
 
 def _free_port():
