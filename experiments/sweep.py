@@ -97,10 +97,12 @@ MANAGED_FIELDS = {
 
 # Fields left out of a run's hash: where files are, how often they are logged or saved,
 # and the rendering chunk. None changes the trained weights, and jaxnerf.train lets each
-# change on resume (a test keeps this a subset of SAFE_TO_CHANGE_ON_RESUME), so a run
-# stays the same run when they change. data_dir enters the hash by its folder name.
+# change on resume with --allow_config_change, which the sweep passes (a test keeps this
+# a subset of SAFE_TO_CHANGE_ON_RESUME), so a run stays the same run when they change.
+# data_dir enters the hash by its folder name.
 NOT_HASHED = frozenset(
     {
+        "allow_config_change",
         "data_dir",
         "train_dir",
         "print_every",
@@ -752,7 +754,15 @@ class Sweeper:
                 log = run.run_dir / "train.log"
                 how = "resuming training from its checkpoint" if resuming else "training"
                 self.say(index, run, f"{how} (log: {log})")
-                command = [sys.executable, "-m", "jaxnerf.train", f"--flagfile={flagfile}"]
+                # The sweep compares the hashed fields itself (config_conflict); the
+                # others may change between sweeps, as NOT_HASHED says.
+                command = [
+                    sys.executable,
+                    "-m",
+                    "jaxnerf.train",
+                    f"--flagfile={flagfile}",
+                    "--allow_config_change",
+                ]
                 returncode, seconds = self._call(index, run, command, log, lock.fd)
                 # Every attempt counts towards the run's train time, a stopped one too.
                 status["train_seconds"] = status.get("train_seconds", 0.0) + seconds

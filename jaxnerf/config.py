@@ -15,7 +15,8 @@ from typing import Any
 
 from jaxnerf.errors import ConfigError
 
-# Fields that do not change what is trained: a resumed run may change them freely.
+# Fields a resumed run may change with --allow_config_change: where files are, how long
+# to train and how often to log or save, and the fault guards. Others are refused.
 SAFE_TO_CHANGE_ON_RESUME = frozenset(
     {
         "data_dir",
@@ -28,12 +29,20 @@ SAFE_TO_CHANGE_ON_RESUME = frozenset(
         "eval_at_end",
         "eval_max_images",
         "max_nonfinite_steps",
+        "blank_check_steps",
+        "blank_patience",
+        "blank_restarts",
+        "allow_config_change",
     }
 )
 
 
-# Fields that jitted code never reads.
-_NOT_COMPILED = SAFE_TO_CHANGE_ON_RESUME - {"max_steps"}
+# Fields that jitted code never reads (the central-crop rays of precrop_steps reach the
+# train step as an index array, not through the config).
+_NOT_COMPILED = (SAFE_TO_CHANGE_ON_RESUME - {"max_steps"}) | {
+    "precrop_steps",
+    "precrop_fraction",
+}
 
 
 def _field(default: Any, help_text: str) -> Any:
@@ -83,12 +92,28 @@ class Config:
     lr_warmup_mult: float = _field(0.01, "Learning-rate multiplier at the start of warm-up.")
     max_steps: int = _field(300000, "Training steps.")
     seed: int = _field(0, "Seed for initialisation and every random draw of training.")
+    precrop_steps: int = _field(
+        0, "First steps drawing rays only from the image centres (paper code, Blender: 500)."
+    )
+    precrop_fraction: float = _field(
+        0.5, "Side of the central crop of --precrop_steps, as a fraction of the image side."
+    )
     # Run management.
     print_every: int = _field(100, "Steps between progress lines and metrics.jsonl rows.")
     checkpoint_every: int = _field(5000, "Steps between checkpoints.")
     keep_checkpoints: int = _field(3, "Newest checkpoints kept on disk.")
     max_nonfinite_steps: int = _field(
         10, "Consecutive skipped steps with a non-finite loss before training stops."
+    )
+    blank_check_steps: int = _field(
+        2000, "Early steps watched for a blank render (opacity ~0 or ~1 on every ray; 0: off)."
+    )
+    blank_patience: int = _field(100, "Blank steps in a row that count as a collapse.")
+    blank_restarts: int = _field(
+        0, "On a collapse, restart from step 0 with the next seed, at most this often (0: warn)."
+    )
+    allow_config_change: bool = _field(
+        False, "Resume although safe fields (max_steps, intervals, data_dir...) changed."
     )
     chunk: int = _field(4096, "Rays per rendering chunk at evaluation.")
     eval_at_end: bool = _field(False, "Evaluate on the test split when training ends.")
@@ -109,6 +134,7 @@ class Config:
             "chunk",
             "factor",
             "max_nonfinite_steps",
+            "blank_patience",
         ]
         for name in positive:
             if getattr(self, name) <= 0:
@@ -124,6 +150,9 @@ class Config:
             "eval_max_images",
             "seed",
             "llff_hold",
+            "precrop_steps",
+            "blank_check_steps",
+            "blank_restarts",
         ]
         for name in non_negative:
             if getattr(self, name) < 0:
@@ -144,6 +173,8 @@ class Config:
             raise ConfigError(f"--skip_layer must be >= 0, got {self.skip_layer}.")
         if not (self.lr_init > 0 and self.lr_final > 0):
             raise ConfigError("--lr_init and --lr_final must be positive.")
+        if not 0 < self.precrop_fraction <= 1:
+            raise ConfigError(f"--precrop_fraction must be in (0, 1], got {self.precrop_fraction}.")
         if self.density_noise < 0:
             raise ConfigError(f"--density_noise must be >= 0, got {self.density_noise}.")
         return self

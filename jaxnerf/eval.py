@@ -106,7 +106,9 @@ def restore_run(train_dir: str, data_dir: str = "") -> tuple[Config, training.Tr
     checkpointer = checkpoints.Checkpointer(run, config.keep_checkpoints)
     if checkpointer.latest_step() is None:
         raise ConfigError(f"{run} holds no checkpoint yet; train first (python -m jaxnerf.train).")
-    state = checkpointer.restore(training.init_state(config))
+    # The newest intact checkpoint: a damaged newer one is reported and skipped (the
+    # trainer, on resuming, moves it aside).
+    state, _ = checkpointer.restore_newest(training.init_state(config))
     checkpointer.close()
     return config, state
 

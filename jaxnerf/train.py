@@ -4,23 +4,32 @@
     python -m jaxnerf.train --flagfile=experiments/blender_cpu.flags \\
         --data_dir=../shared/data/nerf_synthetic/lego --train_dir=runs/lego_cpu
 
-A train_dir that already holds checkpoints is resumed from the newest one; since the
-randomness of step k depends only on (seed, k), the resumed run equals an
-uninterrupted one. Progress goes to stdout and train_dir/metrics.jsonl.
+A train_dir that already holds checkpoints is resumed from the newest intact one; since
+the randomness of step k depends only on (seed, k) and the state and the loop's
+counters are all in the checkpoint, the resumed run equals an uninterrupted one, however
+it was stopped (SIGKILL included). SIGINT/SIGTERM save a checkpoint and exit with 130.
+Progress goes to stdout and train_dir/metrics.jsonl (with rows for skipped non-finite
+steps and blank renders). See the README's "Faults and resuming".
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
+import functools
 import json
 import math
+import os
 import pathlib
 import signal
 import sys
+import threading
 import time
+from collections.abc import Callable
 
 import jax
+import jax.numpy as jnp
 from absl import app, flags, logging
 
 from jaxnerf import checkpoints, datasets, scene, training
@@ -47,34 +56,238 @@ def resolve_config() -> Config:
     return config
 
 
-def check_resume_config(config: Config, saved_path: pathlib.Path) -> None:
-    """Refuses to resume a run whose saved config differs in a field that matters."""
+def _resolved(path: str) -> str:
+    return os.path.realpath(os.path.expanduser(path)) if path else path
+
+
+def config_changes(saved: Config, config: Config) -> list[str]:
+    """The names of the fields in which `config` differs from a run's saved config.
+
+    train_dir is left out (the saved config is the one found in it, wherever the
+    folder now is), and so is allow_config_change (a permission of one command);
+    data_dir counts as changed only when it resolves to another folder.
+    """
+    changed = []
+    for field in dataclasses.fields(Config):
+        name = field.name
+        if name in ("train_dir", "allow_config_change"):
+            continue
+        old, new = getattr(saved, name), getattr(config, name)
+        if name == "data_dir":
+            old, new = _resolved(old), _resolved(new)
+        if old != new:
+            changed.append(name)
+    return changed
+
+
+def check_resume_config(config: Config, saved_path: pathlib.Path) -> list[str]:
+    """Refuses to resume a run whose saved config differs, unless allowed; the changes.
+
+    Changes of fields outside SAFE_TO_CHANGE_ON_RESUME are always refused, safe ones
+    unless --allow_config_change is given. Returns the names of the accepted changes.
+    """
     saved = Config.load(saved_path)
-    differing = [
-        f"{f.name} (saved {getattr(saved, f.name)!r}, now {getattr(config, f.name)!r})"
-        for f in dataclasses.fields(Config)
-        if f.name not in config_lib.SAFE_TO_CHANGE_ON_RESUME
-        and getattr(saved, f.name) != getattr(config, f.name)
-    ]
-    if differing:
-        raise ConfigError(
-            f"{saved_path.parent} was trained with a different config: {'; '.join(differing)}. "
-            "Use the same flags to resume, or pick a new --train_dir."
+    changed = config_changes(saved, config)
+
+    def describe(names: list[str]) -> str:
+        return "; ".join(
+            f"{n} (saved {getattr(saved, n)!r}, now {getattr(config, n)!r})" for n in names
         )
+
+    unsafe = [n for n in changed if n not in config_lib.SAFE_TO_CHANGE_ON_RESUME]
+    if unsafe:
+        raise ConfigError(
+            f"{saved_path.parent} was trained with a different config: {describe(unsafe)}. "
+            f"These change what is trained: resume with the saved values ({saved_path}), "
+            "or pick a new --train_dir."
+        )
+    if changed and not config.allow_config_change:
+        raise ConfigError(
+            f"{saved_path.parent} was trained with other values of {describe(changed)}. "
+            "Pass --allow_config_change to resume with the new values, or use the saved "
+            f"ones ({saved_path})."
+        )
+    return changed
 
 
 class _StopRequest:
-    """Turns SIGINT/SIGTERM into a request honoured between steps (then a checkpoint)."""
+    """SIGINT/SIGTERM: a checkpoint, then exit 130 with a line saying how to resume.
 
-    def __init__(self):
-        self.signal_name = None
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._handle)
+    The training loop honours a request between steps. While the run holds nothing
+    beyond its newest checkpoint (loading data, restoring, compiling, or a fresh
+    state), a watcher thread exits at once instead: Python runs signal handlers only
+    between bytecodes, and an XLA compilation can take a minute. It learns of signals
+    through signal.set_wakeup_fd. A second signal exits at once, without saving (the
+    checkpoints on disk stay consistent: writes are atomic).
+    """
+
+    _SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, train_dir: pathlib.Path):
+        self.train_dir = train_dir
+        self.signal_name: str | None = None
+        self._lock = threading.Lock()
+        self._step: int | None = None  # The step of the state in memory.
+        self._saved_step: int | None = None  # The newest checkpoint's.
+        self._busy = 0  # Inside a checkpoint write or move.
+        self._honouring = False  # The loop is saving and exiting: leave it to it.
+        self._old_handlers = {sig: signal.signal(sig, self._handle) for sig in self._SIGNALS}
+        self._read_fd, self._write_fd = os.pipe()
+        os.set_blocking(self._write_fd, False)
+        self._old_wakeup_fd = signal.set_wakeup_fd(self._write_fd)
+        self._watcher = threading.Thread(target=self._watch, name="stop-request", daemon=True)
+        self._watcher.start()
 
     def _handle(self, signum, frame):
-        if self.signal_name is not None:  # A second signal: stop now.
-            raise KeyboardInterrupt
-        self.signal_name = signal.Signals(signum).name
+        if self.signal_name is None:
+            self.signal_name = signal.Signals(signum).name
+
+    def _watch(self) -> None:
+        received = 0
+        while True:
+            try:
+                data = os.read(self._read_fd, 64)
+            except OSError:
+                return
+            if not data:
+                return
+            for signum in data:
+                if signum not in self._SIGNALS:
+                    continue
+                received += 1
+                with self._lock:
+                    if received > 1:
+                        self._print_exit(signal.Signals(signum).name, "stopped without saving")
+                        os._exit(130)
+                    if not self._honouring and self._idle():
+                        self._print_exit(signal.Signals(signum).name, "nothing new to save")
+                        os._exit(130)
+
+    def _idle(self) -> bool:
+        """Whether the run holds nothing a checkpoint lacks (a fresh state counts)."""
+        return not self._busy and (self._step is None or self._step <= (self._saved_step or 0))
+
+    def _print_exit(self, name: str, what: str) -> None:
+        where = (
+            f"the newest checkpoint is step {self._saved_step}"
+            if self._saved_step is not None
+            else "there is no checkpoint yet"
+        )
+        print(
+            f"{name}: {what}; {where}. Resume with the same command "
+            f"(--train_dir={self.train_dir}).",
+            flush=True,
+        )
+        sys.stderr.flush()
+
+    def exit(self, save: Callable[[], None]) -> None:
+        """Honours the request in the training loop: saves unless idle, exits with 130."""
+        with self._lock:
+            self._honouring = True
+            idle = self._idle()
+        if idle:
+            what = "nothing new to save"
+        else:
+            save()
+            what = "saved a checkpoint"
+        with self._lock:
+            self._print_exit(self.signal_name, what)
+        sys.exit(130)
+
+    def made(self, step: int) -> None:
+        with self._lock:
+            self._step = step
+
+    def saved(self, step: int | None) -> None:
+        with self._lock:
+            self._saved_step = step
+
+    @contextlib.contextmanager
+    def busy(self):
+        with self._lock:
+            self._busy += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._busy -= 1
+
+    def close(self) -> None:
+        signal.set_wakeup_fd(self._old_wakeup_fd)
+        for sig, handler in self._old_handlers.items():
+            signal.signal(sig, handler)
+        os.close(self._write_fd)  # The watcher reads end-of-file and returns.
+        self._watcher.join(timeout=5)
+        os.close(self._read_fd)
+
+
+class _MetricsLog:
+    """train_dir/metrics.jsonl: one JSON object per line, each with its "step"."""
+
+    def __init__(self, path: pathlib.Path):
+        self.path = path
+
+    def append(self, row: dict) -> None:
+        try:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(row) + "\n")
+        except OSError as e:
+            raise TrainingError(
+                f"Cannot write {self.path} ({e}). Free some disk space and run the same "
+                "command again to resume from the newest checkpoint."
+            ) from None
+
+    def drop_after(self, step: int) -> None:
+        """Drops the rows after `step` (a killed run's, to be logged again on resuming)
+        and lines cut short by a kill, so the log reads as one uninterrupted run's."""
+        if not self.path.exists():
+            return
+        lines = self.path.read_text().splitlines()
+        kept = []
+        for line in lines:
+            try:
+                row = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= step:
+                kept.append(line)
+        if kept == lines:
+            return
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        try:
+            tmp.write_text("".join(line + "\n" for line in kept))
+            os.replace(tmp, self.path)
+        except OSError as e:
+            raise TrainingError(
+                f"Cannot rewrite {self.path} ({e}). Free some disk space and run the same "
+                "command again."
+            ) from None
+
+    def move_to(self, destination: pathlib.Path) -> None:
+        if self.path.exists():
+            destination.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(self.path, destination)
+
+
+def _prepare_train_dir(config: Config) -> None:
+    """Creates train_dir (or checks a resumed run's config) and saves config.json."""
+    train_dir = pathlib.Path(config.train_dir)
+    try:
+        train_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"Cannot create --train_dir {train_dir} ({e}).") from None
+    config_path = train_dir / "config.json"
+    if config_path.exists():
+        changed = check_resume_config(config, config_path)
+        if changed:
+            print(f"Resuming {train_dir} with new values of {', '.join(changed)}.")
+    try:
+        # The permission to change fields belongs to this command, not to the run.
+        dataclasses.replace(config, allow_config_change=False).save(config_path)
+    except OSError as e:
+        raise ConfigError(
+            f"Cannot write to --train_dir {train_dir} ({e}); pick a folder you can write to."
+        ) from None
 
 
 def train(config: Config, until_step: int | None = None) -> training.TrainState:
@@ -83,16 +296,16 @@ def train(config: Config, until_step: int | None = None) -> training.TrainState:
     until_step: stop (with a checkpoint) after this step instead, as a kill would;
       the schedule still runs to max_steps.
     """
-    train_dir = pathlib.Path(config.train_dir)
+    stop = _StopRequest(pathlib.Path(config.train_dir))
     try:
-        train_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ConfigError(f"Cannot create --train_dir {train_dir} ({e}).") from None
-    config_path = train_dir / "config.json"
-    if config_path.exists():
-        check_resume_config(config, config_path)
-    config.save(config_path)
+        return _train(config, until_step, stop)
+    finally:
+        stop.close()
 
+
+def _train(config: Config, until_step: int | None, stop: _StopRequest) -> training.TrainState:
+    train_dir = pathlib.Path(config.train_dir)
+    _prepare_train_dir(config)
     split = datasets.load_split(config, "train")
     rays, pixels = datasets.split_rays(split, config)
     all_rays, all_pixels = training.device_rays(rays, pixels)
@@ -100,71 +313,166 @@ def train(config: Config, until_step: int | None = None) -> training.TrainState:
         f"Training on {len(split.names)} images of {split.width}x{split.height} "
         f"({all_pixels.shape[0]} rays) from {config.data_dir}; jax devices: {jax.devices()}"
     )
+    central_rays = None
+    if config.precrop_steps > 0:
+        index = training.central_ray_indices(
+            len(split.names), split.height, split.width, config.precrop_fraction
+        )
+        if index.size == 0:
+            raise ConfigError(
+                f"--precrop_fraction={config.precrop_fraction} leaves no central pixels in "
+                f"{split.width}x{split.height} images; raise it."
+            )
+        central_rays = jnp.asarray(index)
 
-    checkpointer = checkpoints.Checkpointer(train_dir, config.keep_checkpoints)
-    state = training.init_state(config)
-    if checkpointer.latest_step() is not None:
-        state = checkpointer.restore(state)
-        print(f"Resumed from {checkpointer.directory}/{int(state.step)}")
-    step = int(state.step)
-    last_step = config.max_steps if until_step is None else min(until_step, config.max_steps)
-    compile_config = config.for_compile()
-    stop = _StopRequest()
-    log_path = train_dir / "metrics.jsonl"
-    window_start, window_steps, first_step = time.perf_counter(), 0, True
-    nonfinite_in_a_row = 0
     try:
-        while step < last_step:
-            if stop.signal_name:
-                checkpointer.save(state)
-                print(
-                    f"{stop.signal_name}: saved step {step} to {checkpointer.directory}. "
-                    f"Resume with the same command (--train_dir={train_dir})."
-                )
-                sys.exit(130)
-            state, stats = training.train_step(state, all_rays, all_pixels, compile_config)
-            step += 1
-            if not bool(stats["finite"]):
-                nonfinite_in_a_row += 1
-                print(f"step {step}: non-finite loss {float(stats['loss'])}; step skipped.")
-                if nonfinite_in_a_row >= config.max_nonfinite_steps:
-                    raise TrainingError(
-                        f"The loss was non-finite for {nonfinite_in_a_row} steps in a row (up to "
-                        f"step {step}); training stopped. The last good checkpoint is step "
-                        f"{checkpointer.latest_step()} in {checkpointer.directory}. Try a lower "
-                        "--lr_init or more --lr_warmup_steps, and check the images for NaNs."
-                    )
-            else:
-                nonfinite_in_a_row = 0
-            if first_step:
-                # Compilation is timed apart, so rays/s measures steady-state steps.
-                print(
-                    f"Compiled and ran the first step in {time.perf_counter() - window_start:.1f} s"
-                )
-                first_step, window_start = False, time.perf_counter()
-            else:
-                window_steps += 1
-            if step % config.print_every == 0 or step == last_step:
-                elapsed = time.perf_counter() - window_start
-                steps_per_sec = window_steps / elapsed if window_steps else float("nan")
-                row = {k: float(v) for k, v in stats.items()}
-                row.update(step=step, rays_per_sec=steps_per_sec * config.batch_size)
-                with open(log_path, "a") as f:
-                    f.write(json.dumps(row) + "\n")
-                eta = "?"
-                if math.isfinite(steps_per_sec):
-                    eta = datetime.timedelta(seconds=int((last_step - step) / steps_per_sec))
-                print(
-                    f"step {step}/{config.max_steps}  loss {row['loss']:.5f}  "
-                    f"psnr {row['psnr']:.2f}  lr {row['lr']:.2e}  "
-                    f"{row['rays_per_sec']:.0f} rays/s  eta {eta}",
-                    flush=True,
-                )
-                window_start, window_steps = time.perf_counter(), 0
-            if step % config.checkpoint_every == 0 or step == last_step:
-                checkpointer.save(state)
+        checkpointer = checkpoints.Checkpointer(train_dir, config.keep_checkpoints, writer=True)
+    except OSError as e:
+        raise ConfigError(
+            f"Cannot write checkpoints under --train_dir {train_dir} ({e})."
+        ) from None
+    try:
+        return _loop(config, until_step, stop, checkpointer, all_rays, all_pixels, central_rays)
     finally:
         checkpointer.close()
+
+
+def _loop(config, until_step, stop, checkpointer, all_rays, all_pixels, central_rays):
+    """The training loop of train(), from the newest intact checkpoint on."""
+    train_dir = pathlib.Path(config.train_dir)
+    log = _MetricsLog(train_dir / "metrics.jsonl")
+    initial = training.init_state(config)
+    restored = checkpointer.restore_newest(initial)
+    state, info = (initial, {}) if restored is None else restored
+    if restored is not None:
+        print(f"Resumed from {checkpointer.step_path(int(state.step))}")
+    # A blank-render restart trains with seed + restarts; its checkpoints record it.
+    restarts = int(info.get("blank_restarts", 0))
+    run_config = dataclasses.replace(config, seed=config.seed + restarts)
+    if restarts:
+        print(
+            f"This run restarted {restarts} time(s) after a blank render: seed {run_config.seed}."
+        )
+    nonfinite_in_a_row = int(info.get("nonfinite_in_a_row", 0))
+    blank_in_a_row = int(info.get("blank_in_a_row", 0))
+    step = int(state.step)
+    stop.made(step)
+    stop.saved(checkpointer.latest_step())
+    log.drop_after(step)
+
+    def save(state: training.TrainState) -> None:
+        # The loop's counters travel with the state, so a resumed run stops, warns and
+        # restarts exactly where an uninterrupted one would.
+        counters = {
+            "seed": run_config.seed,
+            "blank_restarts": restarts,
+            "nonfinite_in_a_row": nonfinite_in_a_row,
+            "blank_in_a_row": blank_in_a_row,
+        }
+        with stop.busy():
+            checkpointer.save(state, counters)
+        stop.saved(int(state.step))
+
+    last_step = config.max_steps if until_step is None else min(until_step, config.max_steps)
+    compile_config = run_config.for_compile()
+    window_start, window_steps, first_step = time.perf_counter(), 0, True
+    while step < last_step:
+        if stop.signal_name:
+            stop.exit(functools.partial(save, state))
+        subset = central_rays if step < config.precrop_steps else None
+        state, stats = training.train_step(state, all_rays, all_pixels, compile_config, subset)
+        stats = jax.device_get(stats)
+        step += 1
+        stop.made(step)
+        finite = bool(stats["finite"])
+        if finite:
+            nonfinite_in_a_row = 0
+        else:
+            nonfinite_in_a_row += 1
+            loss = float(stats["loss"])
+            print(
+                f"step {step}: non-finite loss {loss}; step skipped "
+                f"({nonfinite_in_a_row} in a row)."
+            )
+            log.append(
+                {
+                    "step": step,
+                    "event": "nonfinite_step_skipped",
+                    "loss": loss,
+                    "in_a_row": nonfinite_in_a_row,
+                }
+            )
+            if nonfinite_in_a_row >= config.max_nonfinite_steps:
+                raise TrainingError(
+                    f"The loss was non-finite for {nonfinite_in_a_row} steps in a row (up to "
+                    f"step {step}); training stopped. The last good checkpoint is step "
+                    f"{checkpointer.latest_step()} in {checkpointer.directory}. Try a lower "
+                    "--lr_init or more --lr_warmup_steps, and check the images for NaNs."
+                )
+        if finite and step <= config.blank_check_steps:
+            blank = training.is_blank(float(stats["acc_min"]), float(stats["acc_max"]), config)
+            blank_in_a_row = blank_in_a_row + 1 if blank else 0
+            if blank_in_a_row == config.blank_patience:
+                what = (
+                    f"the render has been blank (opacity between {float(stats['acc_min']):.3f} "
+                    f"and {float(stats['acc_max']):.3f} on every ray of the batch) for "
+                    f"{blank_in_a_row} steps in a row, up to step {step}"
+                )
+                log.append({"step": step, "event": "blank_render", "seed": run_config.seed})
+                if restarts < config.blank_restarts:
+                    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+                    aside = train_dir / f"blank_seed{run_config.seed}-{stamp}"
+                    with stop.busy():
+                        checkpointer.move_all(aside / "checkpoints")
+                        log.move_to(aside / "metrics.jsonl")
+                    restarts += 1
+                    run_config = dataclasses.replace(config, seed=config.seed + restarts)
+                    print(
+                        f"With seed {run_config.seed - 1}, {what}. Restarting from step 0 with "
+                        f"seed {run_config.seed} (restart {restarts} of at most "
+                        f"{config.blank_restarts}); the abandoned attempt is in {aside}. "
+                        f"To repeat this run directly, train with --seed={run_config.seed}.",
+                        flush=True,
+                    )
+                    compile_config = run_config.for_compile()
+                    state = training.init_state(run_config)
+                    step, nonfinite_in_a_row, blank_in_a_row = 0, 0, 0
+                    stop.made(step)
+                    save(state)  # From here a kill resumes the new attempt.
+                    log.append({"step": 0, "event": "blank_restart", "seed": run_config.seed})
+                    window_start, window_steps, first_step = time.perf_counter(), 0, True
+                    continue
+                print(
+                    f"Warning: {what}, the known white/black-image failure. Training goes "
+                    "on; --blank_restarts=1 restarts from scratch with the next seed when "
+                    "this happens, and --precrop_steps=500 (the image centres first, as the "
+                    "paper's code trains Blender scenes) helps avoid it.",
+                    flush=True,
+                )
+        if first_step:
+            # Compilation is timed apart, so rays/s measures steady-state steps.
+            print(f"Compiled and ran the first step in {time.perf_counter() - window_start:.1f} s")
+            first_step, window_start = False, time.perf_counter()
+        else:
+            window_steps += 1
+        if step % config.print_every == 0 or step == last_step:
+            elapsed = time.perf_counter() - window_start
+            steps_per_sec = window_steps / elapsed if window_steps else float("nan")
+            row = {k: float(v) for k, v in stats.items()}
+            row.update(step=step, rays_per_sec=steps_per_sec * config.batch_size)
+            log.append(row)
+            eta = "?"
+            if math.isfinite(steps_per_sec):
+                eta = datetime.timedelta(seconds=int((last_step - step) / steps_per_sec))
+            print(
+                f"step {step}/{config.max_steps}  loss {row['loss']:.5f}  "
+                f"psnr {row['psnr']:.2f}  lr {row['lr']:.2e}  "
+                f"{row['rays_per_sec']:.0f} rays/s  eta {eta}",
+                flush=True,
+            )
+            window_start, window_steps = time.perf_counter(), 0
+        if step % config.checkpoint_every == 0 or step == last_step:
+            save(state)
     return state
 
 

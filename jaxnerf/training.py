@@ -65,23 +65,41 @@ def loss_fn(
     """Sum of the coarse and fine MSE against the pixels [batch, 3]."""
     results = model.render_rays(params, key, rays, config, randomized=True)
     mses = [jnp.mean((result.rgb - pixels) ** 2) for result in results]
-    stats = {"mse_coarse": mses[0], "mse": mses[-1], "acc": jnp.mean(results[-1].acc)}
+    acc = results[-1].acc
+    stats = {
+        "mse_coarse": mses[0],
+        "mse": mses[-1],
+        "acc": jnp.mean(acc),
+        "acc_min": jnp.min(acc),
+        "acc_max": jnp.max(acc),
+    }
     return sum(mses), stats
 
 
 @functools.partial(jax.jit, static_argnames=("config",), donate_argnames=("state",))
 def train_step(
-    state: TrainState, all_rays: rays_lib.Rays, all_pixels: jnp.ndarray, config: Config
+    state: TrainState,
+    all_rays: rays_lib.Rays,
+    all_pixels: jnp.ndarray,
+    config: Config,
+    ray_subset: jnp.ndarray | None = None,
 ) -> tuple[TrainState, dict[str, jnp.ndarray]]:
     """One Adam step on batch_size rays drawn at random from all training rays.
 
     all_rays: Rays with leading shape [num_rays], every training ray.
     all_pixels: [num_rays, 3] float32, their colours.
-    Returns: the next state and {"loss", "psnr", "mse", "mse_coarse", "acc", "lr",
-      "finite"}; a step whose loss or gradients are not finite changes no parameter.
+    ray_subset: optional [num_subset] int32 indices into all_rays (e.g. the central
+      rays of central_ray_indices); the batch is then drawn from these only.
+    Returns: the next state and {"loss", "psnr", "mse", "mse_coarse", "acc",
+      "acc_min", "acc_max", "lr", "finite"} (acc*: opacity of the fine render over the
+      batch); a step whose loss or gradients are not finite changes no parameter.
     """
     batch_key, render_key = jax.random.split(step_key(config, state.step))
-    index = jax.random.randint(batch_key, (config.batch_size,), 0, all_pixels.shape[0])
+    if ray_subset is None:
+        index = jax.random.randint(batch_key, (config.batch_size,), 0, all_pixels.shape[0])
+    else:
+        pick = jax.random.randint(batch_key, (config.batch_size,), 0, ray_subset.shape[0])
+        index = ray_subset[pick]
     rays = jax.tree.map(lambda x: x[index], all_rays)
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
         state.params, render_key, rays, all_pixels[index], config
@@ -101,6 +119,37 @@ def train_step(
     stats = dict(stats, loss=loss, psnr=mse_to_psnr(stats["mse"]), finite=finite)
     stats["lr"] = learning_rate(state.step, config)
     return TrainState(step=state.step + 1, params=params, opt_state=opt_state), stats
+
+
+def central_ray_indices(num_images: int, height: int, width: int, fraction: float) -> np.ndarray:
+    """Indices of the rays in the central crop of every image, as the paper's code crops.
+
+    The rays are those of datasets.split_rays: image-major, then row, then column. The
+    crop keeps rows [h/2 - dh, h/2 + dh) with dh = floor(floor(h/2) * fraction), and
+    the same for columns. Returns [num_images * 2dh * 2dw] int32 (empty when dh or dw
+    is 0).
+    """
+    half_h, half_w = int(height // 2 * fraction), int(width // 2 * fraction)
+    rows = np.arange(height // 2 - half_h, height // 2 + half_h)
+    cols = np.arange(width // 2 - half_w, width // 2 + half_w)
+    images = np.arange(num_images)
+    index = (images[:, None, None] * height + rows[None, :, None]) * width + cols[None, None, :]
+    return index.reshape(-1).astype(np.int32)
+
+
+# Opacity within this of 0 (or 1) on every ray of a batch counts as a blank render.
+BLANK_TOLERANCE = 0.01
+
+
+def is_blank(acc_min: float, acc_max: float, config: Config) -> bool:
+    """Whether a batch's fine render is blank: every ray nearly transparent, or (on
+    Blender scenes, whose backgrounds are empty space) every ray nearly opaque.
+
+    acc_min, acc_max: the least and greatest opacity over the batch (train_step stats).
+    """
+    transparent = acc_max < BLANK_TOLERANCE
+    opaque = config.dataset == "blender" and acc_min > 1.0 - BLANK_TOLERANCE
+    return bool(transparent or opaque)
 
 
 def device_rays(rays: rays_lib.Rays, pixels: np.ndarray) -> tuple[rays_lib.Rays, jnp.ndarray]:

@@ -96,8 +96,13 @@ def test_resume_refuses_a_changed_config(scene_config, tmp_path):
     train_lib.train(cfg)
     with pytest.raises(train_lib.ConfigError, match="net_width"):
         train_lib.train(dataclasses.replace(cfg, net_width=8))
-    # Safe fields may change: this continues to step 4.
-    assert int(train_lib.train(dataclasses.replace(cfg, max_steps=4, print_every=1)).step) == 4
+    # Safe fields may change when asked: this continues to step 4.
+    longer = dataclasses.replace(cfg, max_steps=4, print_every=1)
+    with pytest.raises(train_lib.ConfigError, match="max_steps.*--allow_config_change"):
+        train_lib.train(longer)
+    assert int(train_lib.train(dataclasses.replace(longer, allow_config_change=True)).step) == 4
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["max_steps"] == 4 and saved["allow_config_change"] is False
 
 
 def test_evaluate_writes_images_and_metrics(scene_config, tmp_path):
