@@ -20,6 +20,7 @@ run while a checkpoint is being written.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import datetime
 import hashlib
 import json
@@ -143,7 +144,8 @@ class Checkpointer:
             self._manager.save(step, args=ocp.args.StandardSave(state), custom_metadata=metadata)
             self._manager.wait_until_finished()
         except Exception as e:  # orbax and tensorstore wrap OS errors in several types
-            self._manager.close()
+            with contextlib.suppress(Exception):  # It may report the same error again.
+                self._manager.close()
             self._remove_unfinished()
             self._manager = self._open()
             newest = self.latest_step()

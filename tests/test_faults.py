@@ -296,6 +296,8 @@ def test_no_restorable_checkpoint_is_an_error(cfg, tmp_path):
     assert (tmp_path / "checkpoints" / "2").is_dir()  # Nothing moved: maybe not damage.
 
 
+# Orbax's writer threads report the failed write once more while shutting down.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_full_disk_during_a_write_keeps_the_previous_checkpoint(cfg, tmp_path):
     state = training.init_state(cfg)
     messages = []  # Not printed: pytest's capture file is under the size limit too.
@@ -433,6 +435,14 @@ def test_precrop_steps_draw_only_central_rays(cfg, tmp_path, monkeypatch):
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     skipped = [r["step"] for r in rows if r.get("event") == "nonfinite_step_skipped"]
     assert skipped == [4, 5, 6]  # Steps 1-3 saw only the centre; 4 to 6 every ray.
+
+
+def test_blank_means_all_transparent_or_on_blender_scenes_all_opaque():
+    blender, llff = Config(dataset="blender"), Config(dataset="llff")
+    assert training.is_blank(0.0, 0.005, blender) and training.is_blank(0.0, 0.005, llff)
+    assert training.is_blank(0.995, 1.0, blender)
+    assert not training.is_blank(0.995, 1.0, llff)  # Forward-facing scenes fill the frame.
+    assert not training.is_blank(0.0, 1.0, blender) and not training.is_blank(0.0, 0.02, llff)
 
 
 def _white_scene_config(cfg, train_dir, **changes):
