@@ -71,17 +71,24 @@ def _resolved(path: str) -> str:
     return os.path.realpath(os.path.expanduser(path)) if path else path
 
 
+_NOT_COMPARED_ON_RESUME = frozenset(
+    {"train_dir", "allow_config_change", "coordinator_address", "num_processes", "process_id"}
+)
+
+
 def config_changes(saved: Config, config: Config) -> list[str]:
     """The names of the fields in which `config` differs from a run's saved config.
 
     train_dir is left out (the saved config is the one found in it, wherever the
-    folder now is), and so is allow_config_change (a permission of one command);
-    data_dir counts as changed only when it resolves to another folder.
+    folder now is), and so are allow_config_change (a permission of one command) and
+    the process flags (each process of a run has its own --process_id, and a run may
+    resume on another number of processes: the batch does not depend on it); data_dir
+    counts as changed only when it resolves to another folder.
     """
     changed = []
     for field in dataclasses.fields(Config):
         name = field.name
-        if name in ("train_dir", "allow_config_change"):
+        if name in _NOT_COMPARED_ON_RESUME:
             continue
         old, new = getattr(saved, name), getattr(config, name)
         if name == "data_dir":

@@ -358,6 +358,11 @@ def test_resume_config_changes_need_permission(cfg, tmp_path):
         train_dir=str(tmp_path / "moved"),
     )
     assert train_lib.check_resume_config(same, path) == []
+    # Process 1 of a multi-process run reads the config.json that process 0 wrote.
+    other_process = dataclasses.replace(
+        cfg, coordinator_address="127.0.0.1:1234", num_processes=2, process_id=1
+    )
+    assert train_lib.check_resume_config(other_process, path) == []
     safe = dataclasses.replace(cfg, max_steps=7, print_every=3)
     with pytest.raises(ConfigError, match="max_steps .*print_every.*--allow_config_change"):
         train_lib.check_resume_config(safe, path)
