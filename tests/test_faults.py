@@ -38,7 +38,7 @@ def cfg(tiny_config, tiny_scene):
     # One max_steps for all tests, which stop early with until_step: they share one
     # compiled train step.
     return dataclasses.replace(
-        tiny_config, data_dir=str(tiny_scene), max_steps=600, print_every=10, checkpoint_every=2
+        tiny_config, data_dir=str(tiny_scene), max_steps=300, print_every=10, checkpoint_every=2
     )
 
 
@@ -150,7 +150,7 @@ def _write_flagfile(path, config):
 
 
 def test_killed_anywhere_resumes_to_the_uninterrupted_result(cfg, tmp_path, start_trainer):
-    run_cfg = dataclasses.replace(cfg, checkpoint_every=100, print_every=25, keep_checkpoints=2)
+    run_cfg = dataclasses.replace(cfg, checkpoint_every=50, print_every=25, keep_checkpoints=2)
     reference = train_lib.train(dataclasses.replace(run_cfg, train_dir=str(tmp_path / "ref")))
 
     run_dir = tmp_path / "run"
@@ -163,34 +163,34 @@ def test_killed_anywhere_resumes_to_the_uninterrupted_result(cfg, tmp_path, star
     }
     ckpt_dir = run_dir / "checkpoints"
 
-    # 1. SIGKILL while the checkpoint of step 200 is being written (the hook holds the
-    #    write open): step 100 stays the newest complete checkpoint.
-    first = start_trainer(flagfile, tmp_path, JAXNERF_TEST_SLOW_CHECKPOINT="60@200", **cache)
-    first.wait_for(lambda: any(ckpt_dir.glob("200.orbax-checkpoint-tmp*")))
+    # 1. SIGKILL while the checkpoint of step 100 is being written (the hook holds the
+    #    write open): step 50 stays the newest complete checkpoint.
+    first = start_trainer(flagfile, tmp_path, JAXNERF_TEST_SLOW_CHECKPOINT="60@100", **cache)
+    first.wait_for(lambda: any(ckpt_dir.glob("100.orbax-checkpoint-tmp*")))
     first.proc.send_signal(signal.SIGKILL)
     assert first.finish() == -signal.SIGKILL
-    assert (ckpt_dir / "100").is_dir() and not (ckpt_dir / "200").exists()
+    assert (ckpt_dir / "50").is_dir() and not (ckpt_dir / "100").exists()
 
-    # 2. SIGKILL mid-training, soon after step 275 was printed.
+    # 2. SIGKILL mid-training, soon after step 175 was printed.
     second = start_trainer(flagfile, tmp_path, **cache)
-    second.wait_for_line("step 275/600")
+    second.wait_for_line("step 175/300")
     second.proc.send_signal(signal.SIGKILL)
     assert second.finish() == -signal.SIGKILL
     assert "a checkpoint write that never finished" in second.output
-    assert f"Resumed from {ckpt_dir / '100'}" in second.output
+    assert f"Resumed from {ckpt_dir / '50'}" in second.output
     assert not list(ckpt_dir.glob("*orbax-checkpoint-tmp*"))
 
     # 3. Run to the end; the result is the uninterrupted run's, bit for bit.
     last = start_trainer(flagfile, tmp_path, **cache)
     assert last.finish() == 0, last.output
     resumed_from = re.search(r"Resumed from .*/checkpoints/(\d+)", last.output)
-    assert resumed_from and int(resumed_from.group(1)) >= 200, last.output
+    assert resumed_from and int(resumed_from.group(1)) >= 150, last.output
     final = _restore_final(run_dir, run_cfg)
-    assert int(final.step) == 600
+    assert int(final.step) == 300
     assert _leaves_equal(final.params, reference.params)
     assert _leaves_equal(final.opt_state, reference.opt_state)
     # The log reads as one run's: rows a killed process wrote past its checkpoint went.
-    assert _steps_logged(run_dir) == list(range(25, 601, 25))
+    assert _steps_logged(run_dir) == list(range(25, 301, 25))
 
 
 def test_sigterm_saves_the_current_step_and_exits_130(cfg, tmp_path, capsys, monkeypatch):

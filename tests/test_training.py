@@ -19,7 +19,9 @@ def tiny_scene(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def scene_config(tiny_config, tiny_scene):
-    return dataclasses.replace(tiny_config, data_dir=str(tiny_scene), print_every=10)
+    # One max_steps for the training tests, which stop early with until_step: they share
+    # one compiled train step.
+    return dataclasses.replace(tiny_config, data_dir=str(tiny_scene), print_every=10, max_steps=24)
 
 
 def _leaves_equal(a, b):
@@ -31,7 +33,7 @@ def _leaves_equal(a, b):
 def test_train_steps_lower_the_loss(scene_config):
     split = datasets.load_split(scene_config, "train")
     all_rays, all_pixels = training.device_rays(*datasets.split_rays(split, scene_config))
-    cfg = scene_config.for_compile()
+    cfg = dataclasses.replace(scene_config, max_steps=100).for_compile()
     state = training.init_state(cfg)
     losses = []
     for _ in range(60):
@@ -92,22 +94,23 @@ def test_resume_equals_uninterrupted_run(scene_config, tmp_path):
 
 
 def test_resume_refuses_a_changed_config(scene_config, tmp_path):
-    cfg = dataclasses.replace(scene_config, max_steps=2, train_dir=str(tmp_path))
-    train_lib.train(cfg)
+    cfg = dataclasses.replace(scene_config, train_dir=str(tmp_path))
+    train_lib.train(cfg, until_step=2)
     with pytest.raises(train_lib.ConfigError, match="net_width"):
-        train_lib.train(dataclasses.replace(cfg, net_width=8))
+        train_lib.train(dataclasses.replace(cfg, net_width=8), until_step=4)
     # Safe fields may change when asked: this continues to step 4.
-    longer = dataclasses.replace(cfg, max_steps=4, print_every=1)
-    with pytest.raises(train_lib.ConfigError, match="max_steps.*--allow_config_change"):
-        train_lib.train(longer)
-    assert int(train_lib.train(dataclasses.replace(longer, allow_config_change=True)).step) == 4
+    changed = dataclasses.replace(cfg, print_every=1, checkpoint_every=3)
+    with pytest.raises(train_lib.ConfigError, match="print_every.*--allow_config_change"):
+        train_lib.train(changed, until_step=4)
+    allowed = dataclasses.replace(changed, allow_config_change=True)
+    assert int(train_lib.train(allowed, until_step=4).step) == 4
     saved = json.loads((tmp_path / "config.json").read_text())
-    assert saved["max_steps"] == 4 and saved["allow_config_change"] is False
+    assert saved["print_every"] == 1 and saved["allow_config_change"] is False
 
 
 def test_evaluate_writes_images_and_metrics(scene_config, tmp_path):
-    cfg = dataclasses.replace(scene_config, max_steps=3, train_dir=str(tmp_path))
-    train_lib.train(cfg)
+    cfg = dataclasses.replace(scene_config, train_dir=str(tmp_path))
+    train_lib.train(cfg, until_step=3)
     restored_cfg, state = eval_lib.restore_run(str(tmp_path))
     result = eval_lib.evaluate(restored_cfg, state.params, int(state.step), "test")
     out = tmp_path / "eval_test_3"
@@ -121,8 +124,8 @@ def test_evaluate_writes_images_and_metrics(scene_config, tmp_path):
 def test_render_path_writes_frames_and_gif(scene_config, tmp_path):
     from jaxnerf import render
 
-    cfg = dataclasses.replace(scene_config, max_steps=2, train_dir=str(tmp_path))
-    state = train_lib.train(cfg)
+    cfg = dataclasses.replace(scene_config, train_dir=str(tmp_path))
+    state = train_lib.train(cfg, until_step=2)
     out = render.render_path(cfg, state.params, 2, num_frames=2)
     assert out.name == "render_orbit_2"
     frames = iio.imread(out / "rgb.gif")
@@ -142,7 +145,6 @@ def test_non_finite_steps_are_skipped_then_stop_training(scene_config, tmp_path,
     cfg = dataclasses.replace(
         scene_config,
         train_dir=str(tmp_path),
-        max_steps=20,
         checkpoint_every=2,
         max_nonfinite_steps=3,
     )
