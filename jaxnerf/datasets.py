@@ -263,6 +263,18 @@ def _frame_image_path(root: pathlib.Path, file_path: str) -> pathlib.Path:
     return root / (file_path if has_suffix else file_path + ".png")
 
 
+def _scene_folder(data_dir: str | os.PathLike, split: str) -> pathlib.Path:
+    """The scene folder, checked to exist and be a folder, and the split's name."""
+    root = pathlib.Path(data_dir)
+    if _path_kind(root) == "missing":
+        raise DataError(f"Data folder {root} does not exist; check --data_dir.")
+    if _path_kind(root) != "folder":
+        raise DataError(f"--data_dir {root} is a file; it must be the scene's folder.")
+    if split not in SPLITS:
+        raise DataError(f"Unknown split {split!r}; use one of {SPLITS}.")
+    return root
+
+
 def load_blender(
     data_dir: str | os.PathLike,
     split: str,
@@ -279,13 +291,7 @@ def load_blender(
     image_range: (start, stop): read only these frames of the split (a process's
       share of a multi-host run); None: all.
     """
-    root = pathlib.Path(data_dir)
-    if _path_kind(root) == "missing":
-        raise DataError(f"Data folder {root} does not exist; check --data_dir.")
-    if _path_kind(root) != "folder":
-        raise DataError(f"--data_dir {root} is a file; it must be the scene's folder.")
-    if split not in SPLITS:
-        raise DataError(f"Unknown split {split!r}; use one of {SPLITS}.")
+    root = _scene_folder(data_dir, split)
     json_path = root / f"transforms_{split}.json"
     meta = _read_json(json_path)
     angle = meta.get("camera_angle_x")
@@ -498,13 +504,7 @@ def load_llff(
     image_range: (start, stop): read only these images of the split (a process's
       share of a multi-host run; the poses are still normalised over all); None: all.
     """
-    root = pathlib.Path(data_dir)
-    if _path_kind(root) == "missing":
-        raise DataError(f"Data folder {root} does not exist; check --data_dir.")
-    if _path_kind(root) != "folder":
-        raise DataError(f"--data_dir {root} is a file; it must be the scene's folder.")
-    if split not in SPLITS:
-        raise DataError(f"Unknown split {split!r}; use one of {SPLITS}.")
+    root = _scene_folder(data_dir, split)
     poses_path = root / "poses_bounds.npy"
     raw = _read_poses_bounds(poses_path)
     folder = root / f"images_{factor}"

@@ -377,6 +377,19 @@ class Written:
     atol: float = 1e-6
 
 
+def _mutate_image(path, kind, extra, rng, written):
+    """Deletes or rewrites one image file; records what a correct reader must return."""
+    if kind == "delete":
+        path.unlink(missing_ok=True)
+        written.pop(path, None)
+        return
+    original = path.read_bytes() if path.exists() else b""
+    data, record = _image_variant(kind, original, rng, extra)
+    path.write_bytes(data)
+    if record is not None:
+        written[path] = record
+
+
 def _image_variant(kind, original: bytes, rng: np.random.Generator, extra) -> tuple[bytes, Written]:
     if kind == "truncate":
         # The reader may accept a cut-off file only if it decodes to the full image.
@@ -507,16 +520,7 @@ def _write_blender(root, mutations, rng):
             _apply_json(meta, copy.deepcopy(mutation))
         elif mutation[0] == "image":
             _, index, kind, extra = mutation
-            path = (root / "train" / f"r_{index}.png").resolve()
-            if kind == "delete":
-                path.unlink(missing_ok=True)
-                written.pop(path, None)
-                continue
-            original = path.read_bytes() if path.exists() else b""
-            data, record = _image_variant(kind, original, rng, extra)
-            path.write_bytes(data)
-            if record is not None:
-                written[path] = record
+            _mutate_image((root / "train" / f"r_{index}.png").resolve(), kind, extra, rng, written)
         else:
             text_mutations.append(mutation)
     text = json.dumps(meta).encode()
@@ -654,15 +658,7 @@ def _write_llff_fuzzed(root, mutations, rng):
         elif mutation[0] == "image":
             _, index, kind, extra = mutation
             path = (root / "images" / f"image{index:03d}.png").resolve()
-            if kind == "delete":
-                path.unlink(missing_ok=True)
-                written.pop(path, None)
-                continue
-            original = path.read_bytes() if path.exists() else b""
-            data, record = _image_variant(kind, original, rng, extra)
-            path.write_bytes(data)
-            if record is not None:
-                written[path] = record
+            _mutate_image(path, kind, extra, rng, written)
         elif mutation[0] == "extra_image":
             path = (root / "images" / "image999.png").resolve()
             pixels = rng.integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
