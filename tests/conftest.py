@@ -3,9 +3,17 @@
 import os
 import pathlib
 
-import pytest
+# The suite compiles many tiny programs and runs few steps of each: LLVM's cheapest
+# optimization level compiles faster (the suite ran about a fifth faster). Set
+# before jax starts its backend; subprocesses started by tests inherit it. The tests
+# compare code paths compiled alike, so none depends on the level.
+os.environ["XLA_FLAGS"] = " ".join(
+    [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]
+).strip()
 
-from jaxnerf.config import Config
+import pytest  # noqa: E402
+
+from jaxnerf.config import Config  # noqa: E402
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
