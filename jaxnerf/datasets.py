@@ -613,10 +613,7 @@ def load_split(
 
 def count_images(config: Config, split: str) -> int:
     """How many images the split holds, without reading them."""
-    root = pathlib.Path(config.data_dir)
-    if not root.is_dir():
-        what = "is a file; it must be the scene's folder" if root.exists() else "does not exist"
-        raise DataError(f"Data folder {root} {what}; check --data_dir.")
+    root = _scene_folder(config.data_dir, split)
     if config.dataset == "llff":
         poses_path = root / "poses_bounds.npy"
         try:
