@@ -4,13 +4,15 @@
         [--batch_size=1024] [--steps=5] [--memory_batch_sizes=1024,4096]
 
 In one process and one run: the dense fp32 (and bf16) matmul peak measured with
-jax; for each preset the jitted train step (compile time, median seconds per step
-after warm-up, rays/s, XLA's FLOP count of the compiled step, achieved GFLOP/s and
-its fraction of the peak); rendering a 200x200 image the same way; and the train
-step's memory (XLA's buffer assignment, and the peak resident set of a child
-process that runs it) at each memory batch size. Prints a table and writes
-benchmark.json. Ratios are what to compare: this machine is shared and noisy, so
-quote medians measured in the same run.
+jax, sampled at the start and at the end; for each preset the jitted train step
+(compile time, median seconds per step after warm-up, rays/s, XLA's FLOP count of
+the step, achieved GFLOP/s and its fraction of the peak), the plain NeRF step of
+jaxnerf/reference.py on the same batch (the straightforward jit the fast one is
+tested against), the step with --mixed_precision, and rendering a 200x200 image
+the same way; then the train step's memory (XLA's buffer assignment, and the peak
+resident set of a child process that runs it) at each memory batch size. Prints a
+table and writes benchmark.json. Ratios are what to compare: this machine is shared
+and noisy, so quote medians measured in the same run.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import numpy as np
 from absl import app, flags
 
 from jaxnerf import config as config_lib
-from jaxnerf import model, rays, training
+from jaxnerf import model, rays, reference, training
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parent
 
@@ -42,6 +44,8 @@ flags.DEFINE_integer("render_repeats", 1, "Timed renders per preset.")
 flags.DEFINE_list("memory_batch_sizes", ["1024", "4096"], "Batch sizes for the memory check.")
 flags.DEFINE_string("memory_preset", "blender_paper", "Preset for the memory check.")
 flags.DEFINE_bool("child_rss", True, "Measure peak RSS in a child process per batch size.")
+flags.DEFINE_bool("plain", True, "Also time the plain step of jaxnerf/reference.py.")
+flags.DEFINE_bool("mixed", True, "Also time the train step with --mixed_precision.")
 flags.DEFINE_string("out", "benchmark.json", "Where to write the figures.")
 flags.DEFINE_string("_memory_child", "", "Internal: run one memory probe 'preset:batch'.")
 
@@ -90,14 +94,21 @@ def _flops(compiled) -> float:
     return float(analysis.get("flops", float("nan")))
 
 
+def _ungrouped(config: config_lib.Config, rays_at_once: int) -> config_lib.Config:
+    return dataclasses.replace(config, group_rays=rays_at_once)
+
+
 def time_train_step(config: config_lib.Config, steps: int) -> dict:
+    """The train step as training runs it; its FLOPs from XLA's analysis of the same
+    step compiled without groups (XLA counts a loop's body once, not per trip)."""
     all_rays = synthetic_rays(65536)
     all_pixels = jnp.asarray(np.random.default_rng(2).random((65536, 3)), jnp.float32)
     state = training.init_state(config)
     start = time.perf_counter()
     compiled = training.train_step.lower(state, all_rays, all_pixels, config).compile()
     compile_seconds = time.perf_counter() - start
-    flops = _flops(compiled)
+    whole = _ungrouped(config, config.batch_size)
+    flops = _flops(training.train_step.lower(state, all_rays, all_pixels, whole).compile())
     memory = compiled.memory_analysis()
     holder = {"state": state}
 
@@ -111,30 +122,53 @@ def time_train_step(config: config_lib.Config, steps: int) -> dict:
         "compile_seconds": compile_seconds,
         "seconds_per_step": seconds,
         "rays_per_sec": config.batch_size / seconds,
+        "rays_per_group": model.group_size(config.batch_size, config),
         "gflop_per_step": flops / 1e9,
         "gflops": flops / seconds / 1e9,
         "temp_bytes": getattr(memory, "temp_size_in_bytes", None),
     }
 
 
-def time_render(config: config_lib.Config, size: int, repeats: int) -> dict:
-    params = training.init_state(config).params
+def time_plain_step(config: config_lib.Config, steps: int) -> dict:
+    """The plain NeRF step of jaxnerf/reference.py (a straightforward jit), same batch."""
+    batch = synthetic_rays(config.batch_size)
+    pixels = jnp.asarray(np.random.default_rng(2).random((config.batch_size, 3)), jnp.float32)
+    noise = model.draw_noise(jax.random.key(0), config.batch_size, config)
+    state = training.init_state(config)
+    step = jax.jit(reference.train_step, static_argnames="config")
+    compiled = step.lower(state, batch, pixels, noise, config).compile()
+    seconds = _median_seconds(lambda: compiled(state, batch, pixels, noise), steps)
+    return {"seconds_per_step": seconds, "rays_per_sec": config.batch_size / seconds}
+
+
+def _image_rays(size: int) -> rays.Rays:
     focal = 0.5 * size / np.tan(0.5 * 0.6911112070083618)
     pose = np.array([[1, 0, 0, 0], [0, 0, -1, -4.0], [0, 1, 0, 0]], np.float32)
-    image_rays = rays.generate_rays(size, size, focal, pose)
-    chunk = config.chunk
-    chunk_rays = jax.tree.map(lambda x: x.reshape(-1, 3)[:chunk], image_rays)
+    return rays.generate_rays(size, size, focal, pose)
+
+
+def time_render(config: config_lib.Config, size: int, repeats: int) -> dict:
+    """Rendering an image with the chunk chosen from free memory, as eval does."""
+    params = training.init_state(config).params
+    image_rays = _image_rays(size)
+    chunk = model.auto_chunk(size * size, config)
+    flat = jax.tree.map(lambda x: x.reshape(-1, 3), image_rays)
+    # FLOPs are linear in the rays: XLA's count for 1024 rays rendered without groups.
+    probe = jax.tree.map(lambda x: x[:1024], flat)
+    probe_flops = _flops(
+        model._render_chunk.lower(params, probe, _ungrouped(config, 1024)).compile()
+    )
+    flops = probe_flops * size * size / 1024
     start = time.perf_counter()
-    compiled = model._render_chunk.lower(params, chunk_rays, config).compile()
-    compile_seconds = time.perf_counter() - start
-    num_chunks = -(-size * size // chunk)
-    flops = _flops(compiled) * num_chunks
-    # Warm up the renderer's jit cache on one chunk, not a whole (slow) image.
-    jax.block_until_ready(model._render_chunk(params, chunk_rays, config))
+    jax.block_until_ready(
+        model._render_chunk(params, jax.tree.map(lambda x: x[:chunk], flat), config)
+    )
+    compile_seconds = time.perf_counter() - start  # Compiling and one chunk.
     seconds = _median_seconds(
         lambda: model.render_image(params, image_rays, config, chunk), repeats
     )
     return {
+        "chunk": chunk,
         "compile_seconds": compile_seconds,
         "seconds_per_image": seconds,
         "rays_per_sec": size * size / seconds,
@@ -170,6 +204,10 @@ def child_peak_rss(name: str, batch: int) -> float | None:
     return None
 
 
+def _peak_samples(dtype, count: int) -> list[float]:
+    return [matmul_peak(dtype, repeats=5) for _ in range(count)]
+
+
 def main(argv: list[str]) -> None:
     del argv
     FLAGS = flags.FLAGS
@@ -182,35 +220,53 @@ def main(argv: list[str]) -> None:
             "jax": jax.__version__,
             "devices": [str(d) for d in jax.devices()],
         },
-        "matmul_peak_gflops": {"float32": matmul_peak(jnp.float32)},
     }
+    # The peak is sampled at the start and again at the end; the median of all samples
+    # is the reference, so a slow (shared) moment at one end weighs less.
+    fp32_samples = _peak_samples(jnp.float32, 3)
     try:
-        report["matmul_peak_gflops"]["bfloat16"] = matmul_peak(jnp.bfloat16)
+        bf16_samples = _peak_samples(jnp.bfloat16, 3)
     except Exception as e:  # Some backends lack bf16 dots; the report says so.
-        report["matmul_peak_gflops"]["bfloat16"] = f"unsupported ({e.__class__.__name__})"
-    peak = report["matmul_peak_gflops"]["float32"]
-    print(f"fp32 matmul peak: {peak:.1f} GFLOP/s; bf16: {report['matmul_peak_gflops']['bfloat16']}")
+        bf16_samples = f"unsupported ({e.__class__.__name__})"
+    print(f"fp32 matmul peak samples: {', '.join(f'{x:.0f}' for x in fp32_samples)} GFLOP/s")
 
     report["train"], report["render"] = {}, {}
     for name in FLAGS.presets:
         config = preset_config(name, FLAGS.batch_size)
         train = time_train_step(config, FLAGS.steps)
-        train["fraction_of_peak"] = train["gflops"] / peak
         report["train"][name] = train
         print(
             f"[train {name}] batch {config.batch_size}: {train['seconds_per_step']:.3f} s/step, "
             f"{train['rays_per_sec']:.0f} rays/s, {train['gflop_per_step']:.1f} GFLOP/step, "
-            f"{train['gflops']:.1f} GFLOP/s = {100 * train['fraction_of_peak']:.0f}% of peak "
-            f"(compile {train['compile_seconds']:.1f} s)",
+            f"{train['gflops']:.1f} GFLOP/s (compile {train['compile_seconds']:.1f} s, "
+            f"{train['rays_per_group']} rays per group)",
             flush=True,
         )
+        if FLAGS.plain:
+            plain = time_plain_step(config, max(2, FLAGS.steps // 2))
+            plain["speedup_of_fast_step"] = plain["seconds_per_step"] / train["seconds_per_step"]
+            report["train"][name + ":plain"] = plain
+            print(
+                f"[train {name}, plain reference] {plain['seconds_per_step']:.3f} s/step, "
+                f"{plain['rays_per_sec']:.0f} rays/s; the fast step is "
+                f"{plain['speedup_of_fast_step']:.2f}x as fast",
+                flush=True,
+            )
+        if FLAGS.mixed:
+            mixed = time_train_step(dataclasses.replace(config, mixed_precision=True), FLAGS.steps)
+            mixed["speedup_over_fp32"] = train["seconds_per_step"] / mixed["seconds_per_step"]
+            report["train"][name + ":mixed_precision"] = mixed
+            print(
+                f"[train {name}, mixed precision] {mixed['seconds_per_step']:.3f} s/step, "
+                f"{mixed['rays_per_sec']:.0f} rays/s: {mixed['speedup_over_fp32']:.2f}x fp32",
+                flush=True,
+            )
         render = time_render(config, FLAGS.render_size, FLAGS.render_repeats)
-        render["fraction_of_peak"] = render["gflops"] / peak
         report["render"][name] = render
         print(
             f"[render {name}] {FLAGS.render_size}x{FLAGS.render_size}: "
             f"{render['seconds_per_image']:.2f} s/image, {render['rays_per_sec']:.0f} rays/s, "
-            f"{render['gflops']:.1f} GFLOP/s = {100 * render['fraction_of_peak']:.0f}% of peak",
+            f"{render['gflops']:.1f} GFLOP/s (chunk {render['chunk']} rays)",
             flush=True,
         )
 
@@ -227,6 +283,33 @@ def main(argv: list[str]) -> None:
         report["memory"][f"{FLAGS.memory_preset}@{batch}"] = entry
         figures = ", ".join(f"{k} {v / 2**30:.2f} GiB" for k, v in entry.items() if v)
         print(f"[memory {FLAGS.memory_preset}] batch {batch}: {figures}", flush=True)
+
+    fp32_samples += _peak_samples(jnp.float32, 3)
+    if not isinstance(bf16_samples, str):
+        bf16_samples += _peak_samples(jnp.bfloat16, 3)
+    peak = float(np.median(fp32_samples))
+    report["matmul_peak_gflops"] = {
+        "float32": peak,
+        "float32_samples": fp32_samples,
+        "bfloat16": bf16_samples
+        if isinstance(bf16_samples, str)
+        else float(np.median(bf16_samples)),
+    }
+    bf16_peak = report["matmul_peak_gflops"]["bfloat16"]
+    print(
+        f"fp32 matmul peak: median {peak:.1f} GFLOP/s of {len(fp32_samples)} samples "
+        f"({min(fp32_samples):.0f}-{max(fp32_samples):.0f}); bf16: {bf16_peak}"
+    )
+    print("\nFractions of the matmul peak (fp32; bf16 for mixed precision):")
+    for group in ("train", "render"):
+        for name, entry in report[group].items():
+            if "gflops" not in entry:
+                continue
+            reference_peak = peak
+            if name.endswith(":mixed_precision") and not isinstance(bf16_peak, str):
+                reference_peak = bf16_peak
+            entry["fraction_of_peak"] = entry["gflops"] / reference_peak
+            print(f"  {group} {name}: {100 * entry['fraction_of_peak']:.0f}%")
 
     pathlib.Path(FLAGS.out).write_text(json.dumps(report, indent=2) + "\n")
     print(f"Wrote {FLAGS.out}")

@@ -26,6 +26,8 @@ SAFE_TO_CHANGE_ON_RESUME = frozenset(
         "checkpoint_every",
         "keep_checkpoints",
         "chunk",
+        # How rays are grouped changes only the order of float sums, not the result.
+        "group_rays",
         "eval_at_end",
         "eval_max_images",
         "max_nonfinite_steps",
@@ -44,7 +46,7 @@ SAFE_TO_CHANGE_ON_RESUME = frozenset(
 
 # Fields that jitted code never reads (the central-crop rays of precrop_steps reach the
 # train step as an index array, not through the config).
-_NOT_COMPILED = (SAFE_TO_CHANGE_ON_RESUME - {"max_steps"}) | {
+_NOT_COMPILED = (SAFE_TO_CHANGE_ON_RESUME - {"max_steps", "group_rays"}) | {
     "precrop_steps",
     "precrop_fraction",
 }
@@ -90,6 +92,17 @@ class Config:
     skip_layer: int = _field(4, "Trunk layer after which the encoded input is fed in again.")
     net_depth_viewdirs: int = _field(1, "Layers of the view-direction branch.")
     net_width_viewdirs: int = _field(128, "Units per view-direction layer.")
+    mixed_precision: bool = _field(
+        False,
+        "bfloat16 matmul operands and activations, float32 accumulation, parameters, "
+        "rendering and loss (faster where bf16 matmuls are: recent CPUs, GPUs, TPUs).",
+    )
+    group_rays: int = _field(
+        0,
+        "Rays evaluated together within a train step or render chunk; the batch runs group "
+        "by group (gradients summed), so activations stay in cache and memory stays "
+        "bounded. 0: about 12288 samples per group on a CPU, the whole batch elsewhere.",
+    )
     # Optimisation.
     lr_init: float = _field(5e-4, "Initial learning rate (log-linear decay to lr_final).")
     lr_final: float = _field(5e-6, "Learning rate at max_steps.")
@@ -120,7 +133,9 @@ class Config:
     allow_config_change: bool = _field(
         False, "Resume although safe fields (max_steps, intervals, data_dir...) changed."
     )
-    chunk: int = _field(4096, "Rays per rendering chunk at evaluation.")
+    chunk: int = _field(
+        0, "Rays per rendering chunk at evaluation (0: chosen from the free memory)."
+    )
     eval_at_end: bool = _field(False, "Evaluate on the test split when training ends.")
     eval_max_images: int = _field(0, "Test images evaluated by eval_at_end (0: all).")
     # Several hosts (see README, "Several devices and hosts").
@@ -144,7 +159,6 @@ class Config:
             "print_every",
             "checkpoint_every",
             "keep_checkpoints",
-            "chunk",
             "factor",
             "max_nonfinite_steps",
             "blank_patience",
@@ -161,6 +175,8 @@ class Config:
             "net_depth_viewdirs",
             "lr_warmup_steps",
             "eval_max_images",
+            "chunk",
+            "group_rays",
             "seed",
             "llff_hold",
             "precrop_steps",

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -17,8 +17,49 @@ from jaxnerf.rays import Rays
 
 Params = Any
 
-# The paper's TF code used Glorot-uniform initialisation (TF's Dense default).
-_dense = functools.partial(nn.Dense, kernel_init=nn.initializers.glorot_uniform())
+# Samples evaluated together in one group on a CPU: a 256-wide activation of this
+# many samples (12 MiB) stays in the last-level cache, and the weight-gradient matmuls
+# still see a long contraction. Measured on a 2-core EPYC: 64 paper rays (192 samples
+# each) per group ran the paper's train step 1.4x as fast as the whole batch at once.
+CPU_SAMPLES_PER_GROUP = 12288
+
+
+class Dense(nn.Module):
+    """A dense layer on the concatenation of its inputs, without building it.
+
+    The kernel is [sum of the input widths, features] with Glorot-uniform
+    initialisation (TF's Dense default, used by the paper's code) and the bias starts
+    at 0, exactly as flax's nn.Dense on the concatenated input; each input meets its
+    own rows of the kernel, which saves copying the concatenation (and, in the
+    backward pass, its unused gradient).
+
+    compute_dtype: the dtype of the matmul operands (bfloat16 for mixed precision);
+      products accumulate in float32 and the float32 bias is added to a float32 result.
+    """
+
+    features: int
+    use_bias: bool = True
+    compute_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, *inputs: jnp.ndarray) -> jnp.ndarray:
+        """inputs: arrays [..., d_i]. Returns [..., features] float32."""
+        widths = [x.shape[-1] for x in inputs]
+        kernel = self.param(
+            "kernel", nn.initializers.glorot_uniform(), (sum(widths), self.features)
+        )
+        kernel = kernel.astype(self.compute_dtype)
+        out, start = None, 0
+        for x, width in zip(inputs, widths, strict=True):
+            part = jnp.matmul(
+                x.astype(self.compute_dtype),
+                kernel[start : start + width],
+                preferred_element_type=jnp.float32,
+            )
+            out, start = part if out is None else out + part, start + width
+        if self.use_bias:
+            out = out + self.param("bias", nn.initializers.zeros, (self.features,))
+        return out
 
 
 class NerfMLP(nn.Module):
@@ -28,6 +69,10 @@ class NerfMLP(nn.Module):
     fed in again after layer skip_layer; a density head; then a net_width feature
     layer that meets the view direction in net_depth_viewdirs layers of
     net_width_viewdirs before the RGB head.
+
+    compute_dtype: bfloat16 runs every matmul on bfloat16 operands (mixed precision:
+      float32 parameters, accumulation and outputs); the hidden activations are kept
+      in that dtype, which also halves what the backward pass stores and reads.
     """
 
     net_depth: int = 8
@@ -36,6 +81,7 @@ class NerfMLP(nn.Module):
     net_depth_viewdirs: int = 1
     net_width_viewdirs: int = 128
     use_viewdirs: bool = True
+    compute_dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(
@@ -47,29 +93,37 @@ class NerfMLP(nn.Module):
         viewdirs_enc: [batch, dd] float32, encoded unit view direction per ray, or
           None when use_viewdirs is off.
         Returns: raw_rgb [batch, num_samples, 3] and raw_density
-          [batch, num_samples], both before their activations.
+          [batch, num_samples], float32, both before their activations.
         """
+        dense = functools.partial(Dense, compute_dtype=self.compute_dtype)
+
+        def relu(x: jnp.ndarray) -> jnp.ndarray:
+            return nn.relu(x).astype(self.compute_dtype)
+
         batch, num_samples, _ = points_enc.shape
-        inputs = points_enc.reshape(batch * num_samples, -1)
-        x = inputs
+        inputs = points_enc.reshape(batch * num_samples, -1).astype(self.compute_dtype)
+        layer_inputs = (inputs,)
         for i in range(self.net_depth):
-            x = nn.relu(_dense(self.net_width, name=f"trunk_{i}")(x))
-            if i == self.skip_layer and i < self.net_depth - 1:
-                x = jnp.concatenate([inputs, x], axis=-1)
-        raw_density = _dense(1, name="density")(x)[..., 0]
+            x = relu(dense(self.net_width, name=f"trunk_{i}")(*layer_inputs))
+            # The skip feeds [encoded input, x] to the next layer (kernel rows in that order).
+            skip = i == self.skip_layer and i < self.net_depth - 1
+            layer_inputs = (inputs, x) if skip else (x,)
+        raw_density = dense(1, name="density")(*layer_inputs)[..., 0]
         if self.use_viewdirs:
-            feature = _dense(self.net_width, name="feature")(x)
+            feature = dense(self.net_width, name="feature")(*layer_inputs)
             # Dense(concat([feature, dir])) split into two matmuls: the direction
             # half is computed once per ray, not once per sample, then broadcast.
-            x = _dense(self.net_width_viewdirs, name="viewdirs_0")(feature)
-            dir_term = _dense(self.net_width_viewdirs, use_bias=False, name="viewdirs_0_dir")(
+            x = dense(self.net_width_viewdirs, name="viewdirs_0")(feature)
+            dir_term = dense(self.net_width_viewdirs, use_bias=False, name="viewdirs_0_dir")(
                 viewdirs_enc
             )
             x = x.reshape(batch, num_samples, -1) + dir_term[:, None, :]
-            x = nn.relu(x).reshape(batch * num_samples, -1)
+            layer_inputs = (relu(x).reshape(batch * num_samples, -1),)
             for i in range(1, self.net_depth_viewdirs):
-                x = nn.relu(_dense(self.net_width_viewdirs, name=f"viewdirs_{i}")(x))
-        raw_rgb = _dense(3, name="rgb")(x)
+                layer_inputs = (relu(dense(self.net_width_viewdirs, name=f"viewdirs_{i}")(
+                    *layer_inputs
+                )),)  # fmt: skip
+        raw_rgb = dense(3, name="rgb")(*layer_inputs)
         return raw_rgb.reshape(batch, num_samples, 3), raw_density.reshape(batch, num_samples)
 
 
@@ -81,6 +135,7 @@ def make_mlp(config: Config) -> NerfMLP:
         net_depth_viewdirs=config.net_depth_viewdirs,
         net_width_viewdirs=config.net_width_viewdirs,
         use_viewdirs=config.use_viewdirs,
+        compute_dtype=jnp.bfloat16 if config.mixed_precision else jnp.float32,
     )
 
 
@@ -99,14 +154,54 @@ def init_params(key: jax.Array, config: Config) -> Params:
     return params
 
 
+class RayNoise(NamedTuple):
+    """The random draws of one training forward pass over a batch of rays.
+
+    coarse_jitter: [batch, num_coarse] uniform in [0, 1), sample positions inside
+      the stratified bins.
+    fine_uniform: [batch, num_fine] uniform in [0, 1), the CDF values of the
+      importance samples (None without a fine network).
+    coarse_density: [batch, num_coarse] noise on the coarse raw density (None when
+      density_noise is 0).
+    fine_density: [batch, num_coarse + num_fine] noise on the fine raw density.
+
+    Drawing them for the whole batch up front makes a step's randomness independent
+    of how its rays are grouped.
+    """
+
+    coarse_jitter: jnp.ndarray
+    fine_uniform: jnp.ndarray | None
+    coarse_density: jnp.ndarray | None
+    fine_density: jnp.ndarray | None
+
+
+def draw_noise(key: jax.Array, batch: int, config: Config) -> RayNoise:
+    """The draws of a randomized forward pass over `batch` rays, from one key."""
+    jitter_key, coarse_key, fine_key, fine_density_key = jax.random.split(key, 4)
+    num_coarse, num_fine = config.num_coarse_samples, config.num_fine_samples
+    noisy = config.density_noise > 0
+
+    def normal(k: jax.Array, n: int) -> jnp.ndarray:
+        return config.density_noise * jax.random.normal(k, (batch, n))
+
+    has_fine = num_fine > 0
+    return RayNoise(
+        coarse_jitter=jax.random.uniform(jitter_key, (batch, num_coarse)),
+        fine_uniform=jax.random.uniform(fine_key, (batch, num_fine)) if has_fine else None,
+        coarse_density=normal(coarse_key, num_coarse) if noisy else None,
+        fine_density=normal(fine_density_key, num_coarse + num_fine)
+        if noisy and has_fine
+        else None,
+    )
+
+
 def _evaluate_field(
-    key: jax.Array | None,
     mlp: NerfMLP,
     params: Params,
     rays: Rays,
     t_vals: jnp.ndarray,
+    density_noise: jnp.ndarray | None,
     config: Config,
-    randomized: bool,
 ) -> rendering.RenderResult:
     points = rays.origins[:, None, :] + t_vals[..., None] * rays.directions[:, None, :]
     points_enc = encoding.positional_encoding(points, config.num_freqs_xyz, config.include_input)
@@ -116,62 +211,169 @@ def _evaluate_field(
             rays.viewdirs, config.num_freqs_dir, config.include_input
         )
     raw_rgb, raw_density = mlp.apply({"params": params}, points_enc, viewdirs_enc)
-    density = rendering.density_from_raw(key, raw_density, config.density_noise, randomized)
+    density = rendering.density_from_raw(raw_density, density_noise)
     return rendering.volume_render(
         jax.nn.sigmoid(raw_rgb), density, t_vals, rays.directions, config.white_background
     )
 
 
 def render_rays(
-    params: Params, key: jax.Array | None, rays: Rays, config: Config, randomized: bool
+    params: Params, rays: Rays, config: Config, noise: RayNoise | None = None
 ) -> list[rendering.RenderResult]:
     """The coarse-to-fine forward pass of NeRF for a batch of rays.
 
     params: from init_params.
-    key: PRNG key for stratified jitter, importance sampling and density noise;
-      unused (may be None) when randomized is False.
     rays: Rays with leading shape [batch].
-    randomized: training mode (random samples, density noise) or deterministic.
+    noise: the draws of a training pass (draw_noise); None: the deterministic
+      samples of evaluation, without density noise.
     Returns: [coarse result] or [coarse result, fine result].
     """
-    keys = jax.random.split(key, 4) if randomized else [None] * 4
     mlp = make_mlp(config)
     batch = rays.origins.shape[0]
+    noise = noise or RayNoise(None, None, None, None)
     t_vals = sampling.stratified_samples(
-        keys[0], config.near, config.far, config.num_coarse_samples, batch, randomized,
+        noise.coarse_jitter, config.near, config.far, config.num_coarse_samples, batch,
         config.lindisp,
     )  # fmt: skip
-    coarse = _evaluate_field(keys[1], mlp, params["coarse"], rays, t_vals, config, randomized)
+    coarse = _evaluate_field(mlp, params["coarse"], rays, t_vals, noise.coarse_density, config)
     if config.num_fine_samples == 0:
         return [coarse]
     fine_t_vals = sampling.fine_samples(
-        keys[2], t_vals, coarse.weights, config.num_fine_samples, randomized
+        noise.fine_uniform, t_vals, coarse.weights, config.num_fine_samples
     )
-    fine = _evaluate_field(keys[3], mlp, params["fine"], rays, fine_t_vals, config, randomized)
+    fine = _evaluate_field(mlp, params["fine"], rays, fine_t_vals, noise.fine_density, config)
     return [coarse, fine]
+
+
+def group_size(batch: int, config: Config, num_devices: int = 1) -> int:
+    """Rays per group when `batch` rays are processed group by group.
+
+    config.group_rays, or when it is 0: on a CPU about CPU_SAMPLES_PER_GROUP samples
+    per group; elsewhere the whole batch. The result divides the batch and is a
+    multiple of num_devices (each group is split over the devices).
+    """
+    target = config.group_rays
+    if target == 0:
+        if jax.default_backend() != "cpu":
+            return batch
+        samples = config.num_coarse_samples + config.num_fine_samples
+        target = max(1, CPU_SAMPLES_PER_GROUP // samples)
+    target = max(target, num_devices)
+    fits = [g for g in range(num_devices, min(target, batch) + 1, num_devices) if batch % g == 0]
+    return max(fits) if fits else batch
+
+
+def to_groups(tree: Any, num_groups: int, mesh: Mesh | None = None) -> Any:
+    """[batch, ...] arrays -> [num_groups, batch / num_groups, ...]; group i holds rays
+    i, i + num_groups, i + 2 num_groups, ...
+
+    Strided, not contiguous: rays split over a mesh by blocks then keep their devices
+    (every group is split over all devices), so scanning over groups moves no data.
+    """
+
+    def split(x: jnp.ndarray) -> jnp.ndarray:
+        grouped = jnp.swapaxes(x.reshape(-1, num_groups, *x.shape[1:]), 0, 1)
+        if mesh is not None:
+            grouped = parallel.constrain_groups(grouped, mesh)
+        return grouped
+
+    return jax.tree.map(split, tree)
+
+
+def from_groups(tree: Any) -> Any:
+    """The inverse of to_groups: [num_groups, group, ...] -> [batch, ...]."""
+    return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1).reshape(-1, *x.shape[2:]), tree)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "mesh"))
 def _render_chunk(
     params: Params, rays: Rays, config: Config, mesh: Mesh | None = None
 ) -> tuple[jnp.ndarray, ...]:
-    result = render_rays(params, None, rays, config, randomized=False)[-1]
-    outputs = (result.rgb, result.depth, result.disparity, result.acc)
+    num_devices = 1 if mesh is None else mesh.size
+    num_groups = rays.origins.shape[0] // group_size(rays.origins.shape[0], config, num_devices)
+
+    def render_group(group_rays: Rays) -> tuple[jnp.ndarray, ...]:
+        result = render_rays(params, group_rays, config)[-1]
+        return result.rgb, result.depth, result.disparity, result.acc
+
+    if num_groups == 1:
+        outputs = render_group(rays)
+    else:  # One group after another: its activations stay in cache.
+        outputs = from_groups(jax.lax.map(render_group, to_groups(rays, num_groups, mesh)))
     if mesh is not None:  # Gathered onto every device, so every process holds the image.
         outputs = parallel.constrain_replicated(outputs, mesh)
     return outputs
 
 
+# Rendering may use this fraction of the memory free when it starts.
+_RENDER_MEMORY_FRACTION = 0.25
+# At most this many rays per chunk: an image of more rays is still split, so that no
+# single call holds the device for long.
+MAX_AUTO_CHUNK = 65536
+
+
+def free_memory_bytes(device: jax.Device | None = None) -> int:
+    """Memory free for new buffers: the accelerator's own, or the host's on a CPU."""
+    device = device or jax.devices()[0]
+    stats = device.memory_stats() if device.platform != "cpu" else None
+    if stats and "bytes_limit" in stats:
+        return int(stats["bytes_limit"] - stats.get("bytes_in_use", 0))
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 4 << 30  # No way to ask: assume a modest machine.
+
+
+# Bytes each ray of a chunk holds whatever the grouping: its inputs, its outputs and
+# their host copies.
+_RAY_IO_BYTES = 4 * 32
+
+
+def render_sample_bytes(config: Config) -> int:
+    """An upper estimate of the renderer's memory per sample (forward pass only): a
+    few activations of the widest layer and the encoded input."""
+    encoded = encoding.encoded_size(3, config.num_freqs_xyz, config.include_input)
+    return 4 * (4 * max(config.net_width, config.net_width_viewdirs) + 2 * encoded + 16)
+
+
+def auto_chunk(num_rays: int, config: Config, num_devices: int = 1) -> int:
+    """Rays per render chunk, chosen from the free memory, for images of num_rays rays.
+
+    The chunk is as large as a quarter of the free memory allows (at most
+    MAX_AUTO_CHUNK), a multiple of the group size and of num_devices, then evened out
+    so that an image takes the fewest chunks with the least padding. The same image
+    size always gives the same chunk, so the renderer compiles once per size.
+    """
+    budget = int(free_memory_bytes() * _RENDER_MEMORY_FRACTION)
+    samples = config.num_coarse_samples + config.num_fine_samples
+    group = group_size(MAX_AUTO_CHUNK, config, num_devices)
+    if group < MAX_AUTO_CHUNK:  # Grouped (CPU): one group's activations at a time.
+        largest = (budget - group * samples * render_sample_bytes(config)) // _RAY_IO_BYTES
+    else:  # The whole chunk at once: every ray holds its samples' activations.
+        group = num_devices
+        largest = budget // (samples * render_sample_bytes(config) + _RAY_IO_BYTES)
+    largest = max(group, min(MAX_AUTO_CHUNK, largest) // group * group)
+    num_chunks = -(-num_rays // largest)
+    per_chunk = -(-num_rays // num_chunks)
+    return -(-per_chunk // group) * group
+
+
 def render_image(
-    params: Params, rays: Rays, config: Config, chunk: int, mesh: Mesh | None = None
+    params: Params, rays: Rays, config: Config, chunk: int = 0, mesh: Mesh | None = None
 ) -> dict[str, np.ndarray]:
     """Renders rays of any leading shape deterministically, chunk rays at a time.
 
     Every chunk has the same shape (the last is padded), so the renderer compiles
-    once per chunk size, whatever the image size or count.
+    once per chunk size, whatever the image count; inside a chunk the rays are
+    rendered group by group (group_size).
 
     rays: Rays with leading shape [...] (e.g. [height, width]), the same on every
       process.
+    chunk: rays per chunk; 0: auto_chunk (from the free memory).
     mesh: None: render on the default device. Else each chunk is split along rays
       over the mesh's devices (chunk must divide by their count) and gathered.
     Returns: {"rgb": [..., 3], "depth": [...], "disparity": [...], "acc": [...]}
@@ -180,6 +382,8 @@ def render_image(
     shape = rays.origins.shape[:-1]
     flat = jax.tree.map(lambda x: np.asarray(x).reshape(-1, x.shape[-1]), rays)
     num_rays = flat.origins.shape[0]
+    if chunk == 0:
+        chunk = auto_chunk(num_rays, config, 1 if mesh is None else mesh.size)
     padding = (-num_rays) % chunk
     if padding:
         flat = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], padding, 0)]), flat)

@@ -282,6 +282,12 @@ def gather_batch(
     return jax.tree.map(take, all_rays), take(all_pixels)
 
 
+def constrain_groups(x: jnp.ndarray, mesh: Mesh) -> jnp.ndarray:
+    """Traced: [num_groups, group, ...] split along its second (rays) axis."""
+    spec = P(None, RAYS_AXIS, *([None] * (x.ndim - 2)))
+    return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
+
+
 def constrain_replicated(tree: Any, mesh: Mesh) -> Any:
     """Traced: every leaf replicated on the mesh (parameters, moments, scalars)."""
     return jax.lax.with_sharding_constraint(tree, replicated(mesh))

@@ -27,17 +27,16 @@ class RenderResult(NamedTuple):
     weights: jnp.ndarray
 
 
-def density_from_raw(
-    key: jax.Array | None, raw_density: jnp.ndarray, noise_std: float, randomized: bool
-) -> jnp.ndarray:
+def density_from_raw(raw_density: jnp.ndarray, noise: jnp.ndarray | None = None) -> jnp.ndarray:
     """ReLU density, with the paper's optional Gaussian noise on the raw output.
 
     raw_density: [...] float32, the network's pre-activation density.
-    noise_std: std of the noise added in training (a regulariser against floaters).
+    noise: None, or [...] float32 noise added first (in training, the paper's
+      regulariser against floaters: std times standard normal draws).
     Returns: [...] float32, non-negative density sigma.
     """
-    if randomized and noise_std > 0:
-        raw_density = raw_density + noise_std * jax.random.normal(key, raw_density.shape)
+    if noise is not None:
+        raw_density = raw_density + noise
     return jax.nn.relu(raw_density)
 
 

@@ -1,16 +1,20 @@
-"""Where to evaluate the field along each ray: stratified and importance samples."""
+"""Where to evaluate the field along each ray: stratified and importance samples.
+
+The functions take their random draws as arrays (None: the deterministic samples of
+evaluation), so a batch can be processed in groups of rays with the draws of the
+whole batch; model.draw_noise makes them from a key.
+"""
 
 import jax
 import jax.numpy as jnp
 
 
 def stratified_samples(
-    key: jax.Array | None,
+    jitter: jnp.ndarray | None,
     near: float | jnp.ndarray,
     far: float | jnp.ndarray,
     num_samples: int,
     batch_size: int,
-    randomized: bool,
     lindisp: bool = False,
 ) -> jnp.ndarray:
     """Distances of stratified samples in [near, far].
@@ -19,7 +23,8 @@ def stratified_samples(
     lindisp); in training one sample is drawn uniformly inside each bin, at
     evaluation the bin edges of the paper's code are used (first at near, last at far).
 
-    key: PRNG key for the jitter; unused (may be None) when randomized is False.
+    jitter: [batch_size, num_samples] uniform draws in [0, 1), the position of each
+      sample inside its bin; None: the deterministic samples.
     near, far: scalars or [batch_size, 1], the bounds of each ray.
     Returns: t_vals: [batch_size, num_samples] float32, increasing along each ray.
     """
@@ -29,30 +34,29 @@ def stratified_samples(
     else:
         t_vals = near * (1.0 - steps) + far * steps
     t_vals = jnp.broadcast_to(t_vals, (batch_size, num_samples))
-    if not randomized:
+    if jitter is None:
         return t_vals
     mids = 0.5 * (t_vals[..., 1:] + t_vals[..., :-1])
     upper = jnp.concatenate([mids, t_vals[..., -1:]], axis=-1)
     lower = jnp.concatenate([t_vals[..., :1], mids], axis=-1)
-    u = jax.random.uniform(key, (batch_size, num_samples))
-    return lower + (upper - lower) * u
+    return lower + (upper - lower) * jitter
 
 
 def sample_pdf(
-    key: jax.Array | None,
+    uniform: jnp.ndarray | None,
     bins: jnp.ndarray,
     weights: jnp.ndarray,
     num_samples: int,
-    randomized: bool,
 ) -> jnp.ndarray:
     """Inverse-transform samples from a piecewise-constant PDF per ray.
 
     bins: [batch, num_bins + 1] float32, increasing bin edges.
     weights: [batch, num_bins] float32, non-negative (unnormalised) bin masses.
+    uniform: [batch, num_samples] uniform draws in [0, 1), the CDF values to invert;
+      None: evenly spaced ones (deterministic).
     num_samples: samples per ray.
-    randomized: uniform random CDF values; else evenly spaced ones (deterministic).
     Returns: [batch, num_samples] float32 samples inside [bins[0], bins[-1]], in
-      increasing order of their CDF values (so sorted when not randomized).
+      increasing order of their CDF values (so sorted when deterministic).
     """
     # A small floor keeps the PDF defined (uniform) where all weights are 0.
     weights = weights + 1e-5
@@ -60,10 +64,10 @@ def sample_pdf(
     cdf = jnp.minimum(1.0, jnp.cumsum(pdf[..., :-1], axis=-1))
     batch = bins.shape[0]
     cdf = jnp.concatenate([jnp.zeros((batch, 1)), cdf, jnp.ones((batch, 1))], axis=-1)
-    if randomized:
-        u = jax.random.uniform(key, (batch, num_samples))
-    else:
+    if uniform is None:
         u = jnp.broadcast_to(jnp.linspace(0.0, 1.0, num_samples), (batch, num_samples))
+    else:
+        u = uniform
     # Index of the bin holding each u: count the CDF edges at or below it.
     below = u[..., :, None] >= cdf[..., None, :]
     index = jnp.clip(jnp.sum(below, axis=-1) - 1, 0, cdf.shape[-1] - 2)
@@ -77,23 +81,23 @@ def sample_pdf(
 
 
 def fine_samples(
-    key: jax.Array | None,
+    uniform: jnp.ndarray | None,
     coarse_t_vals: jnp.ndarray,
     coarse_weights: jnp.ndarray,
     num_samples: int,
-    randomized: bool,
 ) -> jnp.ndarray:
     """Hierarchical samples: importance samples from the coarse weights, merged.
 
     As in the paper's code, the PDF's bins are the midpoints between coarse samples
     and its masses are the weights of the interior coarse samples.
 
+    uniform: [batch, num_samples] draws for sample_pdf, or None (deterministic).
     coarse_t_vals: [batch, num_coarse] float32, sorted coarse sample distances.
     coarse_weights: [batch, num_coarse] float32, coarse rendering weights.
     Returns: [batch, num_coarse + num_samples] float32, sorted, gradient-free.
     """
     mids = 0.5 * (coarse_t_vals[..., 1:] + coarse_t_vals[..., :-1])
-    new_t = sample_pdf(key, mids, coarse_weights[..., 1:-1], num_samples, randomized)
+    new_t = sample_pdf(uniform, mids, coarse_weights[..., 1:-1], num_samples)
     t_vals = jnp.sort(jnp.concatenate([coarse_t_vals, new_t], axis=-1), axis=-1)
     # The fine samples are positions, not a path for gradients into the coarse net.
     return jax.lax.stop_gradient(t_vals)

@@ -59,21 +59,68 @@ def step_key(config: Config, step: jnp.ndarray) -> jax.Array:
     return jax.random.fold_in(train_key, step)
 
 
-def loss_fn(
-    params: Any, key: jax.Array, rays: rays_lib.Rays, pixels: jnp.ndarray, config: Config
-) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
-    """Sum of the coarse and fine MSE against the pixels [batch, 3]."""
-    results = model.render_rays(params, key, rays, config, randomized=True)
-    mses = [jnp.mean((result.rgb - pixels) ** 2) for result in results]
+def _group_loss(
+    params: Any,
+    rays: rays_lib.Rays,
+    pixels: jnp.ndarray,
+    noise: model.RayNoise,
+    config: Config,
+    batch_size: int,
+) -> tuple[jnp.ndarray, tuple[jnp.ndarray, ...]]:
+    """A group's share of the batch loss, and its sums for the batch statistics."""
+    results = model.render_rays(params, rays, config, noise)
+    squared_errors = [jnp.sum((result.rgb - pixels) ** 2) for result in results]
     acc = results[-1].acc
+    sums = (squared_errors[0], squared_errors[-1], jnp.sum(acc), jnp.min(acc), jnp.max(acc))
+    return sum(squared_errors) / (3 * batch_size), sums
+
+
+def loss_and_grads(
+    params: Any,
+    key: jax.Array,
+    rays: rays_lib.Rays,
+    pixels: jnp.ndarray,
+    config: Config,
+    mesh: Any = None,
+) -> tuple[jnp.ndarray, dict[str, jnp.ndarray], Any]:
+    """The loss (sum of the coarse and fine MSE against pixels [batch, 3]), its
+    statistics and its gradient, computed group by group (model.group_size).
+
+    The draws of the whole batch are made first (model.draw_noise), so the result is
+    the same, up to the order of float sums, whatever the grouping. Only one group's
+    activations are alive at a time: memory is bounded by the group, not the batch.
+    mesh: the mesh the rays are split over (every group is split over it), or None.
+    Returns: loss, {"mse_coarse", "mse", "acc", "acc_min", "acc_max"}, gradients.
+    """
+    batch = pixels.shape[0]
+    noise = model.draw_noise(key, batch, config)
+    num_groups = batch // model.group_size(batch, config, 1 if mesh is None else mesh.size)
+    grad_fn = jax.value_and_grad(_group_loss, has_aux=True)
+    if num_groups == 1:
+        (loss, sums), grads = grad_fn(params, rays, pixels, noise, config, batch)
+    else:
+
+        def add_group(carry, group):
+            (loss, sums), grads = grad_fn(params, *group, config, batch)
+            total_loss, total_sums, total_grads = carry
+            summed = tuple(a + b for a, b in zip(total_sums[:3], sums[:3], strict=True))
+            extremes = (jnp.minimum(total_sums[3], sums[3]), jnp.maximum(total_sums[4], sums[4]))
+            combined = summed + extremes
+            return (total_loss + loss, combined, jax.tree.map(jnp.add, total_grads, grads)), None
+
+        zero = jnp.zeros((), jnp.float32)
+        start = (zero, (zero, zero, zero, jnp.inf, -jnp.inf), jax.tree.map(jnp.zeros_like, params))
+        groups = model.to_groups((rays, pixels, noise), num_groups, mesh)
+        (loss, sums, grads), _ = jax.lax.scan(add_group, start, groups)
+    sq_coarse, sq_fine, acc_sum, acc_min, acc_max = sums
     stats = {
-        "mse_coarse": mses[0],
-        "mse": mses[-1],
-        "acc": jnp.mean(acc),
-        "acc_min": jnp.min(acc),
-        "acc_max": jnp.max(acc),
+        "mse_coarse": sq_coarse / (3 * batch),
+        "mse": sq_fine / (3 * batch),
+        "acc": acc_sum / batch,
+        "acc_min": acc_min,
+        "acc_max": acc_max,
     }
-    return sum(mses), stats
+    return loss, stats, grads
 
 
 @functools.partial(
@@ -112,9 +159,8 @@ def train_step(
         rays, pixels = jax.tree.map(lambda x: x[index], all_rays), all_pixels[index]
     else:
         rays, pixels = parallel.gather_batch(all_rays, all_pixels, index, layout)
-    (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-        state.params, render_key, rays, pixels, config
-    )
+    mesh = None if layout is None else layout.mesh
+    loss, stats, grads = loss_and_grads(state.params, render_key, rays, pixels, config, mesh)
     updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     # A non-finite loss or gradient must not reach the parameters or Adam's moments:

@@ -1,10 +1,9 @@
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from jaxnerf import encoding, model, rays
+from jaxnerf import encoding, model, rays, reference
 from jaxnerf.config import Config
 
 
@@ -19,7 +18,7 @@ def test_chunked_render_equals_unchunked(tiny_config):
     params = model.init_params(jax.random.key(0), tiny_config)
     batch = _random_rays(250)  # Not a multiple of the chunk: the last is padded.
     chunked = model.render_image(params, batch, tiny_config, chunk=96)
-    whole = model.render_rays(params, None, batch, tiny_config, randomized=False)[-1]
+    whole = model.render_rays(params, batch, tiny_config)[-1]
     np.testing.assert_allclose(chunked["rgb"], whole.rgb, atol=1e-6)
     np.testing.assert_allclose(chunked["depth"], whole.depth, atol=1e-5)
     np.testing.assert_allclose(chunked["acc"], whole.acc, atol=1e-6)
@@ -27,30 +26,6 @@ def test_chunked_render_equals_unchunked(tiny_config):
     image = model.render_image(params, image_rays, tiny_config, chunk=64)
     assert image["rgb"].shape == (12, 20, 3)
     np.testing.assert_allclose(image["rgb"].reshape(-1, 3), whole.rgb[:240], atol=1e-6)
-
-
-def _reference_mlp(params, points_enc, viewdirs_enc, cfg):
-    """The paper's MLP written plainly: concatenations, directions per sample."""
-
-    def dense(name, x):
-        layer = params[name]
-        return x @ layer["kernel"] + layer.get("bias", 0.0)
-
-    x = points_enc
-    for i in range(cfg.net_depth):
-        x = jax.nn.relu(dense(f"trunk_{i}", x))
-        if i == cfg.skip_layer:
-            x = jnp.concatenate([points_enc, x], -1)
-    density = dense("density", x)[..., 0]
-    feature = dense("feature", x)
-    dirs = jnp.broadcast_to(viewdirs_enc[:, None], (*points_enc.shape[:2], viewdirs_enc.shape[-1]))
-    joint_kernel = jnp.concatenate(
-        [params["viewdirs_0"]["kernel"], params["viewdirs_0_dir"]["kernel"]], 0
-    )
-    x = jax.nn.relu(
-        jnp.concatenate([feature, dirs], -1) @ joint_kernel + params["viewdirs_0"]["bias"]
-    )
-    return dense("rgb", x), density
 
 
 def test_mlp_matches_plain_reference(tiny_config):
@@ -62,7 +37,7 @@ def test_mlp_matches_plain_reference(tiny_config):
     points_enc = encoding.positional_encoding(points, cfg.num_freqs_xyz)
     dirs_enc = encoding.positional_encoding(dirs, cfg.num_freqs_dir)
     rgb, density = model.make_mlp(cfg).apply({"params": params}, points_enc, dirs_enc)
-    ref_rgb, ref_density = _reference_mlp(params, points_enc, dirs_enc, cfg)
+    ref_rgb, ref_density = reference.mlp(params, points_enc, dirs_enc, cfg)
     np.testing.assert_allclose(rgb, ref_rgb, atol=1e-5)
     np.testing.assert_allclose(density, ref_density, atol=1e-5)
     assert params["trunk_2"]["kernel"].shape[0] == cfg.net_width + points_enc.shape[-1]
@@ -72,7 +47,9 @@ def test_without_fine_network_or_viewdirs(tiny_config):
     cfg = dataclasses.replace(tiny_config, num_fine_samples=0, use_viewdirs=False)
     params = model.init_params(jax.random.key(0), cfg)
     assert set(params) == {"coarse"} and "feature" not in params["coarse"]
-    results = model.render_rays(params, jax.random.key(1), _random_rays(4), cfg, True)
+    results = model.render_rays(
+        params, _random_rays(4), cfg, model.draw_noise(jax.random.key(1), 4, cfg)
+    )
     assert len(results) == 1 and results[0].weights.shape == (4, cfg.num_coarse_samples)
 
 

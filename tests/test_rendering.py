@@ -52,10 +52,10 @@ def test_background_fills_the_transparent_part():
     assert np.all(np.isfinite(white.depth)) and np.all(np.isfinite(white.disparity))
 
 
-def test_density_noise_only_in_training():
+def test_density_is_relu_of_raw_density_plus_noise():
     raw = jnp.full((1000,), -0.1)
-    key = jax.random.key(0)
-    np.testing.assert_array_equal(rendering.density_from_raw(key, raw, 1.0, False), 0.0)
-    noisy = np.asarray(rendering.density_from_raw(key, raw, 1.0, True))
+    np.testing.assert_array_equal(rendering.density_from_raw(raw), 0.0)
+    noisy = np.asarray(
+        rendering.density_from_raw(raw, jax.random.normal(jax.random.key(0), (1000,)))
+    )
     assert np.all(noisy >= 0) and 0.3 < np.mean(noisy > 0) < 0.6
-    np.testing.assert_array_equal(rendering.density_from_raw(key, raw, 0.0, True), 0.0)

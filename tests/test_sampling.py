@@ -7,7 +7,11 @@ from jaxnerf import sampling
 
 def test_stratified_samples_stay_in_their_bins():
     near, far, n = 2.0, 6.0, 16
-    t = np.asarray(sampling.stratified_samples(jax.random.key(0), near, far, n, 2000, True))
+    t = np.asarray(
+        sampling.stratified_samples(
+            jax.random.uniform(jax.random.key(0), (2000, n)), near, far, n, 2000
+        )
+    )
     edges = np.linspace(near, far, n)
     mids = 0.5 * (edges[1:] + edges[:-1])
     lower = np.concatenate([[near], mids])
@@ -20,9 +24,9 @@ def test_stratified_samples_stay_in_their_bins():
 
 
 def test_deterministic_stratified_samples_are_evenly_spaced():
-    t = np.asarray(sampling.stratified_samples(None, 2.0, 6.0, 5, 3, False))
+    t = np.asarray(sampling.stratified_samples(None, 2.0, 6.0, 5, 3))
     np.testing.assert_allclose(t, np.broadcast_to([2, 3, 4, 5, 6], (3, 5)), rtol=1e-6)
-    t = np.asarray(sampling.stratified_samples(None, 2.0, 6.0, 5, 1, False, lindisp=True))
+    t = np.asarray(sampling.stratified_samples(None, 2.0, 6.0, 5, 1, lindisp=True))
     np.testing.assert_allclose(1 / t[0], np.linspace(0.5, 1 / 6, 5), rtol=1e-6)
 
 
@@ -30,7 +34,9 @@ def test_importance_samples_follow_a_known_piecewise_constant_pdf():
     bins = jnp.array([[0.0, 1.0, 2.0, 3.0, 4.0]])
     weights = jnp.array([[1.0, 0.0, 3.0, 0.0]])
     num = 20000
-    samples = np.asarray(sampling.sample_pdf(jax.random.key(1), bins, weights, num, True))[0]
+    samples = np.asarray(
+        sampling.sample_pdf(jax.random.uniform(jax.random.key(1), (1, num)), bins, weights, num)
+    )[0]
     counts = np.histogram(samples, bins=[0, 1, 2, 3, 4])[0] / num
     # Binomial std of a fraction at n = 20000 is below 0.004: 0.015 is ~4 sigma.
     np.testing.assert_allclose(counts, [0.25, 0.0, 0.75, 0.0], atol=0.015)
@@ -43,7 +49,7 @@ def test_importance_samples_follow_a_known_piecewise_constant_pdf():
 def test_deterministic_importance_samples_are_the_inverse_cdf():
     bins = jnp.array([[0.0, 1.0, 2.0]])
     weights = jnp.array([[1.0, 3.0]])
-    samples = np.asarray(sampling.sample_pdf(None, bins, weights, 5, False))[0]
+    samples = np.asarray(sampling.sample_pdf(None, bins, weights, 5))[0]
     # CDF is 0.25 at 1; inverse at u = 0, .25, .5, .75, 1 (tiny eps in the weights).
     np.testing.assert_allclose(samples, [0.0, 1.0, 4 / 3, 5 / 3, 2.0], atol=1e-4)
 
@@ -51,22 +57,23 @@ def test_deterministic_importance_samples_are_the_inverse_cdf():
 def test_all_zero_weights_give_finite_uniform_samples():
     bins = jnp.broadcast_to(jnp.linspace(2.0, 6.0, 9), (4, 9))
     weights = jnp.zeros((4, 8))
-    for randomized in (True, False):
-        s = np.asarray(sampling.sample_pdf(jax.random.key(2), bins, weights, 1000, randomized))
+    for uniform in (jax.random.uniform(jax.random.key(2), (4, 1000)), None):
+        s = np.asarray(sampling.sample_pdf(uniform, bins, weights, 1000))
         assert np.all(np.isfinite(s)) and s.min() >= 2.0 and s.max() <= 6.0
         assert abs(s.mean() - 4.0) < 0.1
 
 
 def test_fine_samples_are_sorted_merged_and_gradient_free():
-    coarse = sampling.stratified_samples(None, 2.0, 6.0, 8, 3, False)
+    coarse = sampling.stratified_samples(None, 2.0, 6.0, 8, 3)
     weights = jax.random.uniform(jax.random.key(3), (3, 8))
-    fine = sampling.fine_samples(jax.random.key(4), coarse, weights, 16, True)
+    uniform = jax.random.uniform(jax.random.key(4), (3, 16))
+    fine = sampling.fine_samples(uniform, coarse, weights, 16)
     assert fine.shape == (3, 24)
     assert np.all(np.diff(np.asarray(fine), axis=-1) >= 0)
     for c in np.asarray(coarse[0]):
         assert np.any(np.isclose(np.asarray(fine[0]), c))
 
     def total(w):
-        return jnp.sum(sampling.fine_samples(jax.random.key(4), coarse, w, 16, True))
+        return jnp.sum(sampling.fine_samples(uniform, coarse, w, 16))
 
     np.testing.assert_array_equal(jax.grad(total)(weights), 0.0)
