@@ -177,6 +177,19 @@ def time_render(config: config_lib.Config, size: int, repeats: int) -> dict:
     }
 
 
+def _peak_rss_bytes() -> int:
+    """This process's peak resident set. VmHWM, not getrusage: Linux carries ru_maxrss
+    over from the parent through fork and exec, so a child started by a large parent
+    would report the parent's peak."""
+    try:
+        for line in pathlib.Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
 def memory_child(spec: str) -> None:
     """Runs two train steps and prints the process's peak RSS (for the parent)."""
     name, batch = spec.split(":")
@@ -187,7 +200,7 @@ def memory_child(spec: str) -> None:
     for _ in range(2):
         state, stats = training.train_step(state, all_rays, all_pixels, config)
     jax.block_until_ready(stats)
-    print(json.dumps({"max_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
+    print(json.dumps({"max_rss_bytes": _peak_rss_bytes()}))
 
 
 def child_peak_rss(name: str, batch: int) -> float | None:

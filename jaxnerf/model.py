@@ -24,6 +24,62 @@ Params = Any
 CPU_SAMPLES_PER_GROUP = 12288
 
 
+# Rows per block of the weight-gradient matmul (see _weight_gradient).
+_WEIGHT_GRADIENT_BLOCKS = (1024, 512, 256, 128)
+
+
+def _weight_gradient(x: jnp.ndarray, g: jnp.ndarray) -> jnp.ndarray:
+    """x^T g for x [rows, d_in], g [rows, d_out], as float32 [d_in, d_out].
+
+    In bfloat16, XLA:CPU runs this long contraction (thousands of rows) at a third of
+    its bfloat16 matmul rate; cut into blocks of rows, contracted as a batch and
+    summed, at two thirds (the mixed-precision paper step ran 1.3x as fast). In
+    float32 the blocks made the step slower, so float32 keeps the plain product
+    (both measured on a 2-core EPYC).
+    """
+    rows = x.shape[0]
+    blocks = _WEIGHT_GRADIENT_BLOCKS if x.dtype == jnp.bfloat16 else ()
+    block = next((b for b in blocks if rows % b == 0 and rows > b), None)
+    if block is None:
+        return jnp.matmul(x.T, g, preferred_element_type=jnp.float32)
+    return jnp.einsum(
+        "bri,bro->io",
+        x.reshape(-1, block, x.shape[1]),
+        g.reshape(-1, block, g.shape[1]),
+        preferred_element_type=jnp.float32,
+    )
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def dense_matmul(x: jnp.ndarray, kernel: jnp.ndarray, compute_dtype: Any) -> jnp.ndarray:
+    """x [rows, d_in] @ kernel [d_in, d_out] on compute_dtype operands, float32 result.
+
+    The same product as jnp.matmul, with a backward pass written for speed: the
+    weight gradient in blocks (_weight_gradient), accumulated and returned in float32
+    whatever the compute dtype (a bfloat16 gradient would lose the small updates).
+    """
+    return jnp.matmul(
+        x.astype(compute_dtype), kernel.astype(compute_dtype), preferred_element_type=jnp.float32
+    )
+
+
+def _dense_matmul_forward(x, kernel, compute_dtype):
+    x_c, kernel_c = x.astype(compute_dtype), kernel.astype(compute_dtype)
+    out = jnp.matmul(x_c, kernel_c, preferred_element_type=jnp.float32)
+    # The empty array carries x's dtype to the backward pass (its gradient's dtype).
+    return out, (x_c, kernel_c, jnp.zeros((0,), x.dtype))
+
+
+def _dense_matmul_backward(compute_dtype, residuals, g):
+    x_c, kernel_c, x_dtype = residuals
+    g_c = g.astype(compute_dtype)
+    dx = jnp.matmul(g_c, kernel_c.T, preferred_element_type=jnp.float32).astype(x_dtype.dtype)
+    return dx, _weight_gradient(x_c, g_c)
+
+
+dense_matmul.defvjp(_dense_matmul_forward, _dense_matmul_backward)
+
+
 class Dense(nn.Module):
     """A dense layer on the concatenation of its inputs, without building it.
 
@@ -48,14 +104,9 @@ class Dense(nn.Module):
         kernel = self.param(
             "kernel", nn.initializers.glorot_uniform(), (sum(widths), self.features)
         )
-        kernel = kernel.astype(self.compute_dtype)
         out, start = None, 0
         for x, width in zip(inputs, widths, strict=True):
-            part = jnp.matmul(
-                x.astype(self.compute_dtype),
-                kernel[start : start + width],
-                preferred_element_type=jnp.float32,
-            )
+            part = dense_matmul(x, kernel[start : start + width], self.compute_dtype)
             out, start = part if out is None else out + part, start + width
         if self.use_bias:
             out = out + self.param("bias", nn.initializers.zeros, (self.features,))
