@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU check (one call of the device tool, under 12 minutes in all):
 #   1. the benchmark on the paper preset at batch 4096;
-#   2. the paper preset trained on lego for 8 minutes of wall time;
+#   2. the paper preset trained on lego for 7 minutes of wall time;
 #   3. evaluation of 8 test views.
 # The GPU machine already holds a CUDA build of jax, flax, optax, orbax and imageio,
 # so the project is installed there without its dependencies.
@@ -20,7 +20,7 @@ python3 -m pip install -q --no-deps --no-build-isolation -e . 2>&1 | tail -2 || 
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader || true
 
-timeout 180 python3 -m experiments.benchmark --presets=blender_paper --batch_size=4096 \
+timeout 210 python3 -m experiments.benchmark --presets=blender_paper --batch_size=4096 \
     --memory_batch_sizes=4096 --nochild_rss --render_size=400 --out="$OUT/benchmark.json" \
     2>&1 | tee "$OUT/benchmark.log"
 
@@ -29,11 +29,12 @@ python3 - "$LEGO" <<'PY'
 import sys, imageio.v3 as iio
 print("lego image size:", iio.imread(f"{sys.argv[1]}/train/r_0.png").shape)
 PY
-# Train for at most 8 minutes; SIGTERM makes train.py checkpoint and exit.
-timeout --signal=TERM 480 python3 -m jaxnerf.train --flagfile=experiments/blender_paper.flags \
+# Train for at most 7 minutes (the benchmark also times the plain and bf16 steps);
+# SIGTERM makes train.py checkpoint and exit.
+timeout --signal=TERM 420 python3 -m jaxnerf.train --flagfile=experiments/blender_paper.flags \
     --data_dir="$LEGO" --train_dir="$OUT/lego_paper" --print_every=250 \
     --checkpoint_every=2000 2>&1 | grep -v '^[IW][0-9]' | tee "$OUT/train.log" || true
-python3 -m jaxnerf.eval --train_dir="$OUT/lego_paper" --max_images=8 --chunk=16384 \
+python3 -m jaxnerf.eval --train_dir="$OUT/lego_paper" --max_images=8 \
     2>&1 | grep -v '^[IW][0-9]' | tee "$OUT/eval.log"
 cp "$OUT"/lego_paper/eval_test_*/metrics.json "$OUT/eval_metrics.json"
 cp "$OUT"/lego_paper/eval_test_*/rgb_000.png "$OUT/rgb_000.png"
