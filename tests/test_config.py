@@ -29,7 +29,15 @@ def test_paper_preset_is_the_paper():
 
 @pytest.mark.parametrize(
     "field, value",
-    [("batch_size", 0), ("batch_size", -3), ("near", 7.0), ("num_fine_samples", -1), ("factor", 0)],
+    [
+        ("batch_size", 0),
+        ("batch_size", -3),
+        ("near", 7.0),
+        ("num_fine_samples", -1),
+        ("factor", 0),
+        ("chunk", -1),
+        ("group_rays", -2),
+    ],
 )
 def test_out_of_range_values_name_the_flag(field, value):
     with pytest.raises(ConfigError, match=f"--{field}"):

@@ -1,6 +1,8 @@
 import dataclasses
+import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxnerf import encoding, model, rays, reference
@@ -64,3 +66,22 @@ def test_paper_network_shape():
     assert kernels["density"] == (256, 1) and kernels["feature"] == (256, 256)
     assert kernels["viewdirs_0"] == (256, 128) and kernels["viewdirs_0_dir"] == (27, 128)
     assert kernels["rgb"] == (128, 3)
+
+
+def test_dense_matmul_gradients_equal_autodiff_of_the_plain_product():
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(2048, 24)), jnp.float32)  # Rows split in blocks.
+    kernel = jnp.asarray(rng.normal(size=(24, 16)), jnp.float32)
+    weights = jnp.asarray(rng.normal(size=(2048, 16)), jnp.float32)
+
+    def loss(matmul):
+        return lambda x, k: jnp.sum(jnp.tanh(matmul(x, k)) * weights)
+
+    plain = jax.grad(loss(jnp.matmul), argnums=(0, 1))(x, kernel)
+    for dtype, tolerance in ((jnp.float32, 1e-4), (jnp.bfloat16, 3e-2)):
+        matmul = functools.partial(model.dense_matmul, compute_dtype=dtype)
+        fast = jax.grad(loss(matmul), argnums=(0, 1))(x, kernel)
+        for got, want in zip(fast, plain, strict=True):
+            assert got.dtype == jnp.float32
+            scale = float(jnp.max(jnp.abs(want)))
+            np.testing.assert_allclose(got, want, atol=tolerance * scale)
