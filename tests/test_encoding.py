@@ -1,3 +1,4 @@
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -23,3 +24,14 @@ def test_without_input():
     expected = np.concatenate([np.sin([0.25, -0.5, 0.5, -1.0]), np.cos([0.25, -0.5, 0.5, -1.0])])
     np.testing.assert_allclose(out[0], expected, atol=1e-6)
     assert encoding.encoded_size(2, 2, include_input=False) == 8
+
+
+def test_high_octaves_match_float64_sin_and_cos():
+    # Scene coordinates up to 4 at L = 10 reach 2^9 * 4 = 2048 radians.
+    x = np.random.default_rng(0).uniform(-4, 4, size=(20000, 3)).astype(np.float32)
+    got = np.asarray(encoding.positional_encoding(jnp.asarray(x), 10))
+    x64 = x.astype(np.float64)
+    sines = [np.sin(2.0**k * x64) for k in range(10)]
+    cosines = [np.cos(2.0**k * x64) for k in range(10)]
+    want = np.concatenate([x64, *sines, *cosines], axis=-1)
+    np.testing.assert_allclose(got, want, atol=2e-6)
