@@ -12,7 +12,9 @@ tested against), the step with --mixed_precision, and rendering a 200x200 image
 the same way; then the train step's memory (XLA's buffer assignment, and the peak
 resident set of a child process that runs it) at each memory batch size. Prints a
 table and writes benchmark.json. Ratios are what to compare: this machine is shared
-and noisy, so quote medians measured in the same run.
+and noisy, so quote medians measured in the same run; each fraction of the peak is
+given twice, against the run's median peak and against a peak sampled right after
+each timed repeat (the steadier of the two when the machine's speed drifts).
 """
 
 from __future__ import annotations
@@ -59,13 +61,49 @@ def _median_seconds(fn, repeats: int) -> float:
     return float(np.median(times))
 
 
-def matmul_peak(dtype, size: int = 2048, repeats: int = 10) -> float:
-    """Median GFLOP/s of a square matmul (the machine's dense peak as jax sees it)."""
-    a = jnp.asarray(np.random.default_rng(0).random((size, size)), dtype)
-    b = jnp.asarray(np.random.default_rng(1).random((size, size)), dtype)
-    matmul = jax.jit(lambda x, y: jnp.dot(x, y, preferred_element_type=jnp.float32))
-    jax.block_until_ready(matmul(a, b))
-    return 2 * size**3 / _median_seconds(lambda: matmul(a, b), repeats) / 1e9
+class PeakProbe:
+    """The dense matmul peak as jax sees it: the median GFLOP/s of a square matmul.
+
+    The timed work takes a short sample right after each of its repeats, so every
+    timing is paired with a peak measured at the same moment: a shared machine's speed
+    drifts by a fifth within minutes, which moves a fraction against a peak measured
+    minutes apart more than most speed-ups do.
+    """
+
+    def __init__(self, size: int = 2048):
+        self.size = size
+        self._operands: dict = {}
+
+    def sample(self, dtype, repeats: int = 3) -> float:
+        if dtype not in self._operands:
+            rng = np.random.default_rng(0)
+            a = jnp.asarray(rng.random((self.size, self.size)), dtype)
+            b = jnp.asarray(rng.random((self.size, self.size)), dtype)
+            matmul = jax.jit(lambda x, y: jnp.dot(x, y, preferred_element_type=jnp.float32))
+            jax.block_until_ready(matmul(a, b))
+            self._operands[dtype] = (matmul, a, b)
+        matmul, a, b = self._operands[dtype]
+        return 2 * self.size**3 / _median_seconds(lambda: matmul(a, b), repeats) / 1e9
+
+
+PROBE = PeakProbe()
+
+
+def matmul_peak(dtype, repeats: int = 10) -> float:
+    """Median GFLOP/s of a 2048-square matmul (the machine's dense peak as jax sees it)."""
+    return PROBE.sample(dtype, repeats)
+
+
+def _timed_with_peak(fn, repeats: int, flops: float, dtype) -> dict:
+    """Median seconds of fn, and the median over repeats of its GFLOP/s divided by the
+    peak sampled right after it."""
+    times, fractions = [], []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - start)
+        fractions.append(flops / times[-1] / 1e9 / PROBE.sample(dtype))
+    return {"seconds": float(np.median(times)), "paired_fraction": float(np.median(fractions))}
 
 
 def preset_config(name: str, batch_size: int) -> config_lib.Config:
@@ -117,10 +155,13 @@ def time_train_step(config: config_lib.Config, steps: int) -> dict:
         return stats
 
     jax.block_until_ready(one_step())
-    seconds = _median_seconds(one_step, steps)
+    dtype = jnp.bfloat16 if config.mixed_precision else jnp.float32
+    timed = _timed_with_peak(one_step, steps, flops, dtype)
+    seconds = timed["seconds"]
     return {
         "compile_seconds": compile_seconds,
         "seconds_per_step": seconds,
+        "paired_fraction_of_peak": timed["paired_fraction"],
         "rays_per_sec": config.batch_size / seconds,
         "rays_per_group": model.group_size(config.batch_size, config),
         "gflop_per_step": flops / 1e9,
@@ -164,11 +205,13 @@ def time_render(config: config_lib.Config, size: int, repeats: int) -> dict:
         model._render_chunk(params, jax.tree.map(lambda x: x[:chunk], flat), config)
     )
     compile_seconds = time.perf_counter() - start  # Compiling and one chunk.
-    seconds = _median_seconds(
-        lambda: model.render_image(params, image_rays, config, chunk), repeats
+    timed = _timed_with_peak(
+        lambda: model.render_image(params, image_rays, config, chunk), repeats, flops, jnp.float32
     )
+    seconds = timed["seconds"]
     return {
         "chunk": chunk,
+        "paired_fraction_of_peak": timed["paired_fraction"],
         "compile_seconds": compile_seconds,
         "seconds_per_image": seconds,
         "rays_per_sec": size * size / seconds,
@@ -322,7 +365,11 @@ def main(argv: list[str]) -> None:
             if name.endswith(":mixed_precision") and not isinstance(bf16_peak, str):
                 reference_peak = bf16_peak
             entry["fraction_of_peak"] = entry["gflops"] / reference_peak
-            print(f"  {group} {name}: {100 * entry['fraction_of_peak']:.0f}%")
+            print(
+                f"  {group} {name}: {100 * entry['fraction_of_peak']:.0f}% of the run's median "
+                f"peak, {100 * entry['paired_fraction_of_peak']:.0f}% of the peak sampled "
+                "right after each timing"
+            )
 
     pathlib.Path(FLAGS.out).write_text(json.dumps(report, indent=2) + "\n")
     print(f"Wrote {FLAGS.out}")
