@@ -58,9 +58,7 @@ def dense_matmul(x: jnp.ndarray, kernel: jnp.ndarray, compute_dtype: Any) -> jnp
     weight gradient in blocks (_weight_gradient), accumulated and returned in float32
     whatever the compute dtype (a bfloat16 gradient would lose the small updates).
     """
-    return jnp.matmul(
-        x.astype(compute_dtype), kernel.astype(compute_dtype), preferred_element_type=jnp.float32
-    )
+    return _dense_matmul_forward(x, kernel, compute_dtype)[0]
 
 
 def _dense_matmul_forward(x, kernel, compute_dtype):
