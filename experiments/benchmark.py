@@ -15,6 +15,20 @@ table and writes benchmark.json. Ratios are what to compare: this machine is sha
 and noisy, so quote medians measured in the same run; each fraction of the peak is
 given twice, against the run's median peak and against a peak sampled right after
 each timed repeat (the steadier of the two when the machine's speed drifts).
+
+    python -m experiments.benchmark --runs=runs/lego_h,runs/lego_o [--steps=5]
+        [--render_repeats=1]
+
+compares samplers on trained runs instead (random parameters say nothing about
+how much empty space an occupancy grid skips): for each run folder, its newest
+checkpoint renders the first test view at full resolution (median seconds per
+image after a warm-up render; for the occupancy sampler the network evaluations per
+ray of the image and the fraction of its rays with none), then the jitted train
+step runs on the run's training rays exactly as jaxnerf/train.py calls it (median
+seconds per step after a warm-up step, rays/s; for the occupancy sampler the means
+over the timed steps of its samples_per_ray, rays_empty and rays_fit statistics).
+Prints one line per run and a markdown table, and writes them under "samplers";
+the preset timings and the memory check are skipped unless --presets is given.
 """
 
 from __future__ import annotations
@@ -34,7 +48,9 @@ import numpy as np
 from absl import app, flags
 
 from jaxnerf import config as config_lib
-from jaxnerf import model, rays, reference, training
+from jaxnerf import datasets, model, parallel, rays, reference, training
+from jaxnerf import eval as eval_lib
+from jaxnerf import train as train_lib
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parent
 
@@ -49,6 +65,9 @@ flags.DEFINE_bool("child_rss", True, "Measure peak RSS in a child process per ba
 flags.DEFINE_bool("plain", True, "Also time the plain step of jaxnerf/reference.py.")
 flags.DEFINE_bool("mixed", True, "Also time the train step with --mixed_precision.")
 flags.DEFINE_string("out", "benchmark.json", "Where to write the figures.")
+flags.DEFINE_list(
+    "runs", [], "Train dirs of trained runs: compare their samplers (train step, render)."
+)
 flags.DEFINE_string("_memory_child", "", "Internal: run one memory probe 'preset:batch'.")
 
 
@@ -260,6 +279,159 @@ def child_peak_rss(name: str, batch: int) -> float | None:
     return None
 
 
+def hierarchical_evals_per_ray(config: config_lib.Config) -> int:
+    """Network evaluations per ray of the hierarchical sampler: the coarse network at
+    its samples, then (with a fine pass) the fine network at the coarse and the fine
+    samples merged (sampling.fine_samples)."""
+    if config.num_fine_samples == 0:
+        return config.num_coarse_samples
+    return 2 * config.num_coarse_samples + config.num_fine_samples
+
+
+def time_run_render(config: config_lib.Config, state: training.TrainState, repeats: int) -> dict:
+    """The first test view of a run, rendered at full resolution as eval does (one
+    warm-up render to compile, then the median of `repeats`)."""
+    split = datasets.load_split(config, "test")
+    height, width = split.height, split.width
+    view = datasets.camera_rays(height, width, split.focal, split.camera_to_worlds[0], config)
+
+    def render() -> dict:
+        return model.render_image(state.params, view, config, 0, None, state.grid)
+
+    start = time.perf_counter()
+    out = render()  # render_image returns numpy arrays: the work is done.
+    compile_seconds = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = render()
+        times.append(time.perf_counter() - start)
+    seconds = float(np.median(times))
+    result = {
+        "image": split.names[0],
+        "height": height,
+        "width": width,
+        "compile_seconds": compile_seconds,
+        "seconds_per_image": seconds,
+        "rays_per_sec": height * width / seconds,
+        "mean_acc": float(np.mean(out["acc"])),
+    }
+    if "samples" in out:
+        result["evals_per_ray"] = float(np.mean(out["samples"]))
+        result["rays_empty"] = float(np.mean(out["samples"] == 0))
+    else:
+        result["evals_per_ray"] = float(hierarchical_evals_per_ray(config))
+        result["rays_empty"] = 0.0
+    return result
+
+
+def time_run_train_step(
+    config: config_lib.Config, state: training.TrainState, steps: int
+) -> tuple[dict, training.TrainState]:
+    """The train step on the run's training rays, called exactly as jaxnerf/train.py
+    calls it (the state replicated over the device mesh and donated to each step):
+    one warm-up step, then the median seconds of `steps` and, for the occupancy
+    sampler, the means of its per-batch statistics. Returns the figures and the
+    state after the last step (the one passed in is consumed)."""
+    mesh = parallel.device_mesh()
+    all_rays, all_pixels, layout, _ = parallel.load_train_rays(config, mesh)
+    compile_config = config.for_compile()
+    state = parallel.replicate(state, mesh)
+    start = time.perf_counter()
+    state, stats = training.train_step(state, all_rays, all_pixels, compile_config, layout)
+    jax.block_until_ready(stats)
+    compile_seconds = time.perf_counter() - start
+    times, history = [], []
+    for _ in range(steps):
+        start = time.perf_counter()
+        state, stats = training.train_step(state, all_rays, all_pixels, compile_config, layout)
+        stats = jax.device_get(stats)
+        times.append(time.perf_counter() - start)
+        history.append(stats)
+    seconds = float(np.median(times))
+    result = {
+        "compile_seconds": compile_seconds,
+        "seconds_per_step": seconds,
+        "rays_per_sec": config.batch_size / seconds,
+        "batch_size": config.batch_size,
+        "psnr": float(np.mean([s["psnr"] for s in history])),
+    }
+    if config.sampler == "occupancy":
+        for name in ("samples_per_ray", "rays_empty", "rays_fit", "grid_occupied"):
+            result[name] = float(np.mean([s[name] for s in history]))
+        result["evals_per_ray"] = result.pop("samples_per_ray")
+        result["budget_per_ray"] = config.samples_per_ray
+    else:
+        result["evals_per_ray"] = float(hierarchical_evals_per_ray(config))
+        result["rays_empty"] = 0.0
+        result["rays_fit"] = 1.0
+    return result, state
+
+
+def compare_run(train_dir: str, steps: int, render_repeats: int) -> dict:
+    """Restores a trained run, renders its first test view, then times its train step."""
+    config, state = eval_lib.restore_run(train_dir)
+    entry = {"train_dir": train_dir, "sampler": config.sampler, "step": int(state.step)}
+    entry["render"] = time_run_render(config, state, render_repeats)
+    entry["train"], _ = time_run_train_step(config, state, steps)
+    return entry
+
+
+def _percent(fraction: float) -> str:
+    return f"{100 * fraction:.1f}%"
+
+
+def sampler_line(entry: dict) -> str:
+    """One run's figures on one line."""
+    train, render = entry["train"], entry["render"]
+    line = (
+        f"[samplers {entry['train_dir']}] {entry['sampler']} at step {entry['step']}: train "
+        f"{train['seconds_per_step']:.3f} s/step, {train['rays_per_sec']:.0f} rays/s, "
+        f"{train['evals_per_ray']:.1f} evals/ray, {_percent(train['rays_empty'])} of rays "
+        f"with no sample"
+    )
+    if entry["sampler"] == "occupancy":
+        line += (
+            f", {_percent(train['rays_fit'])} fit (budget {train['budget_per_ray']}/ray, "
+            f"{_percent(train['grid_occupied'])} of the grid occupied)"
+        )
+    return line + (
+        f"; render {render['width']}x{render['height']} {render['seconds_per_image']:.2f} "
+        f"s/image, {render['rays_per_sec']:.0f} rays/s, {render['evals_per_ray']:.1f} "
+        f"evals/ray, {_percent(render['rays_empty'])} of rays with no sample"
+    )
+
+
+def sampler_table(entries: list[dict]) -> str:
+    """The comparison as a markdown table, one row per run."""
+    header = (
+        "| run | sampler | train rays/s | evals/ray (train batch) | rays with no sample "
+        "(train) | render s/image (H x W) | evals/ray (test image) | rays with no sample "
+        "(test) |"
+    )
+    rows = [header, "|" + "---|" * 8]
+    for entry in entries:
+        train, render = entry["train"], entry["render"]
+        rows.append(
+            f"| {entry['train_dir']} | {entry['sampler']} | {train['rays_per_sec']:.0f} | "
+            f"{train['evals_per_ray']:.1f} | {_percent(train['rays_empty'])} | "
+            f"{render['seconds_per_image']:.2f} ({render['height']} x {render['width']}) | "
+            f"{render['evals_per_ray']:.1f} | {_percent(render['rays_empty'])} |"
+        )
+    return "\n".join(rows)
+
+
+def compare_samplers(train_dirs: list[str], steps: int, render_repeats: int) -> dict:
+    """compare_run for each run; prints a line per run, then the table."""
+    entries = []
+    for train_dir in train_dirs:
+        entries.append(compare_run(train_dir, steps, render_repeats))
+        print(sampler_line(entries[-1]), flush=True)
+    table = sampler_table(entries)
+    print("\n" + table + "\n", flush=True)
+    return {"runs": entries, "table": table}
+
+
 def _peak_samples(dtype, count: int) -> list[float]:
     return [matmul_peak(dtype, repeats=5) for _ in range(count)]
 
@@ -277,6 +449,13 @@ def main(argv: list[str]) -> None:
             "devices": [str(d) for d in jax.devices()],
         },
     }
+    if FLAGS.runs:
+        train_lib.quiet_library_logs()  # Orbax logs each restore at INFO.
+        report["samplers"] = compare_samplers(FLAGS.runs, FLAGS.steps, FLAGS.render_repeats)
+        if not FLAGS["presets"].present:  # The comparison alone.
+            pathlib.Path(FLAGS.out).write_text(json.dumps(report, indent=2) + "\n")
+            print(f"Wrote {FLAGS.out}")
+            return
     # The peak is sampled at the start and again at the end; the median of all samples
     # is the reference, so a slow (shared) moment at one end weighs less.
     fp32_samples = _peak_samples(jnp.float32, 3)
@@ -327,7 +506,7 @@ def main(argv: list[str]) -> None:
         )
 
     report["memory"] = {}
-    for batch in [int(b) for b in FLAGS.memory_batch_sizes]:
+    for batch in [] if FLAGS.runs else [int(b) for b in FLAGS.memory_batch_sizes]:
         config = preset_config(FLAGS.memory_preset, batch)
         state = training.init_state(config)
         all_rays = synthetic_rays(batch)

@@ -82,6 +82,54 @@ class Config:
     )
     lindisp: bool = _field(False, "Space the stratified samples linearly in disparity.")
     density_noise: float = _field(0.0, "Std of Gaussian noise on raw density while training.")
+    # The occupancy sampler (see jaxnerf/grid.py and jaxnerf/marching.py).
+    sampler: str = _field(
+        "hierarchical",
+        "'hierarchical': the paper's coarse and fine networks on stratified and importance "
+        "samples. 'occupancy': one network on uniform steps through an occupancy grid that "
+        "skips empty space (the num_*_samples flags are then unused).",
+    )
+    grid_resolution: int = _field(128, "Occupancy grid cells per side of the box.")
+    grid_box: str = _field(
+        "",
+        "Occupancy grid box: 'x0,y0,z0,x1,y1,z1', or r for [-r, r]^3. Empty: [-1.5, 1.5]^3 "
+        "for Blender scenes, the cube [-1, 1]^3 for LLFF (the NDC cube with NDC rays).",
+    )
+    grid_update_every: int = _field(16, "Training steps between occupancy grid updates.")
+    grid_update_cells: int = _field(
+        0, "Cells the density network visits per grid update (0: an eighth of the grid)."
+    )
+    grid_warmup_steps: int = _field(
+        256, "First steps in which every cell counts as occupied (cells never visited do too)."
+    )
+    grid_decay: float = _field(
+        0.95, "Each visit keeps max(decay * old density, new density) in a cell."
+    )
+    grid_threshold: float = _field(
+        0.01,
+        "A cell is occupied when the opacity of one march step through it, 1 - exp(-sigma "
+        "step), exceeds this (or the grid's mean opacity, if lower).",
+    )
+    march_steps: int = _field(
+        512, "Occupancy sampler: march steps along the box diagonal (step = diagonal / this)."
+    )
+    samples_per_ray: int = _field(
+        32,
+        "Occupancy sampler: network evaluations per ray of a training batch, on average; "
+        "batch_size * this is the step's fixed sample budget, and rays whose samples do not "
+        "fit drop out of that step's loss (a dynamic batch with static shapes).",
+    )
+    compaction: str = _field(
+        "packed",
+        "Occupancy sampler, training: 'packed' (the kept samples of the batch packed into "
+        "one budget, rays with none cost nothing) or 'per_ray' (the first samples_per_ray "
+        "kept samples of each ray).",
+    )
+    random_background: bool = _field(
+        False,
+        "Occupancy sampler: composite each training ray of an RGBA scene (and its render) "
+        "on a random colour, so that empty space must be transparent, not white.",
+    )
     # Encoding and network.
     num_freqs_xyz: int = _field(10, "Positional-encoding frequencies L for points (0: no PE).")
     num_freqs_dir: int = _field(4, "Positional-encoding frequencies L for view directions.")
@@ -162,6 +210,10 @@ class Config:
             "factor",
             "max_nonfinite_steps",
             "blank_patience",
+            "grid_resolution",
+            "grid_update_every",
+            "march_steps",
+            "samples_per_ray",
         ]
         for name in positive:
             if getattr(self, name) <= 0:
@@ -182,6 +234,8 @@ class Config:
             "precrop_steps",
             "blank_check_steps",
             "blank_restarts",
+            "grid_update_cells",
+            "grid_warmup_steps",
         ]
         for name in non_negative:
             if getattr(self, name) < 0:
@@ -206,8 +260,52 @@ class Config:
             raise ConfigError(f"--precrop_fraction must be in (0, 1], got {self.precrop_fraction}.")
         if self.density_noise < 0:
             raise ConfigError(f"--density_noise must be >= 0, got {self.density_noise}.")
+        self._validate_occupancy()
         self._validate_processes()
         return self
+
+    def _validate_occupancy(self) -> None:
+        if self.sampler not in ("hierarchical", "occupancy"):
+            raise ConfigError(
+                f"--sampler must be 'hierarchical' or 'occupancy', got {self.sampler!r}."
+            )
+        if self.compaction not in ("packed", "per_ray"):
+            raise ConfigError(
+                f"--compaction must be 'packed' or 'per_ray', got {self.compaction!r}."
+            )
+        if self.random_background and self.sampler != "occupancy":
+            raise ConfigError("--random_background needs --sampler=occupancy.")
+        if not 0 <= self.grid_decay <= 1:
+            raise ConfigError(f"--grid_decay must be in [0, 1], got {self.grid_decay}.")
+        if not 0 < self.grid_threshold < 1:
+            raise ConfigError(f"--grid_threshold must be in (0, 1), got {self.grid_threshold}.")
+        if self.grid_resolution > 1024:
+            raise ConfigError(
+                f"--grid_resolution={self.grid_resolution} is over 1024 (a 2^30-cell grid); "
+                "128 or 256 is plenty."
+            )
+        self.grid_bounds  # Parses --grid_box, raising ConfigError when malformed.
+
+    @property
+    def grid_bounds(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """The occupancy grid's box as ((x0, y0, z0), (x1, y1, z1)), from --grid_box."""
+        text = self.grid_box.strip()
+        if not text:
+            r = 1.5 if self.dataset == "blender" else 1.0
+            return (-r, -r, -r), (r, r, r)
+        try:
+            values = [float(v) for v in text.split(",")]
+        except ValueError:
+            values = []
+        if len(values) == 1 and values[0] > 0:
+            r = values[0]
+            return (-r, -r, -r), (r, r, r)
+        if len(values) == 6 and all(a < b for a, b in zip(values[:3], values[3:], strict=True)):
+            return tuple(values[:3]), tuple(values[3:])
+        raise ConfigError(
+            f"--grid_box={self.grid_box!r} must be 'x0,y0,z0,x1,y1,z1' with x0 < x1, y0 < y1 "
+            "and z0 < z1, or one positive number r for the cube [-r, r]^3."
+        )
 
     def _validate_processes(self) -> None:
         if self.num_processes < 0 or self.process_id < -1:

@@ -48,6 +48,8 @@ class SceneSplit:
     camera_to_worlds: [num_images, 4, 4] float32 poses (OpenGL convention).
     focal: focal length in pixels (after downsampling).
     names: [num_images] image file paths, for reports.
+    alpha: [num_images, height, width] float32 opacity of the pixels (Blender RGBA
+      files, downsampled as the images); None: opaque.
     """
 
     images: np.ndarray
@@ -56,6 +58,7 @@ class SceneSplit:
     names: tuple[str, ...]
     bounds: np.ndarray | None = None  # [num_images, 2] near/far depths (LLFF only).
     channels: int | None = None  # Channels of the image files: 4 RGBA, 3 RGB.
+    alpha: np.ndarray | None = None
 
     @property
     def height(self) -> int:
@@ -346,7 +349,13 @@ def load_blender(
     if not (_fits_float32(focal) and focal > 0):
         raise DataError(f"{json_path}: 'camera_angle_x' {angle} gives focal length {focal}.")
     return SceneSplit(
-        rgb.astype(np.float32), np.stack(poses), float(focal), tuple(names), None, channels[0]
+        rgb.astype(np.float32),
+        np.stack(poses),
+        float(focal),
+        tuple(names),
+        None,
+        channels[0],
+        downsample(alpha, factor)[..., 0].astype(np.float32),
     )
 
 
@@ -652,4 +661,19 @@ def split_rays(split: SceneSplit, config: Config) -> tuple[rays_lib.Rays, np.nda
 
     rays = jax.jit(jax.vmap(one))(split.camera_to_worlds)
     rays = jax.tree.map(lambda x: np.asarray(x).reshape(-1, 3), rays)
-    return rays, split.images.reshape(-1, 3)
+    return rays, split_pixels(split, config)
+
+
+def split_pixels(split: SceneSplit, config: Config) -> np.ndarray:
+    """The training targets of a split's pixels, flattened.
+
+    Returns: [num_pixels, 3] float32 RGB composited on the background; with
+      --random_background, [num_pixels, 4]: RGB composited on black (premultiplied by
+      alpha) and alpha, so that the train step composites them on its own draws.
+    """
+    rgb = split.images.reshape(-1, 3)
+    if not config.random_background:
+        return rgb
+    alpha = np.ones_like(rgb[:, :1]) if split.alpha is None else split.alpha.reshape(-1, 1)
+    premultiplied = rgb - (1.0 - alpha) if config.white_background else rgb
+    return np.concatenate([np.clip(premultiplied, 0.0, 1.0), alpha], axis=-1)

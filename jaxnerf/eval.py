@@ -40,11 +40,13 @@ def evaluate(
     chunk: int | None = None,
     max_images: int = 0,
     out_root: str | pathlib.Path | None = None,
+    grid=None,
 ) -> dict:
     """Renders a split, writes its images and metrics.json, returns the metrics.
 
     max_images: evaluate only the first max_images images (0: all).
     out_root: where eval_<split>_<step> goes (default: the run's train_dir).
+    grid: the run's occupancy grid (train state), for the occupancy sampler.
 
     Each chunk of rays is split over every device (of every process, in a
     multi-process run, where all processes call this and process 0 writes).
@@ -65,7 +67,7 @@ def evaluate(
             split.height, split.width, split.focal, split.camera_to_worlds[i], config
         )
 
-        rendered = model.render_image(params, rays, config, chunk, mesh)
+        rendered = model.render_image(params, rays, config, chunk, mesh, grid)
         truth = split.images[i]
         row = {
             "image": split.names[i],
@@ -141,7 +143,15 @@ def main(argv: list[str]) -> None:
     if FLAGS.chunk < 0 or FLAGS.max_images < 0:
         raise ConfigError("--chunk and --max_images must be >= 0.")
     config, state = restore_run(FLAGS.train_dir, FLAGS.data_dir)
-    evaluate(config, state.params, int(state.step), FLAGS.split, FLAGS.chunk, FLAGS.max_images)
+    evaluate(
+        config,
+        state.params,
+        int(state.step),
+        FLAGS.split,
+        FLAGS.chunk,
+        FLAGS.max_images,
+        grid=state.grid,
+    )
 
 
 if __name__ == "__main__":

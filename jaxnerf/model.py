@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 
-from jaxnerf import encoding, parallel, rendering, sampling
+from jaxnerf import encoding, marching, parallel, rendering, sampling
 from jaxnerf.config import Config
 from jaxnerf.rays import Rays
 
@@ -134,15 +134,20 @@ class NerfMLP(nn.Module):
 
     @nn.compact
     def __call__(
-        self, points_enc: jnp.ndarray, viewdirs_enc: jnp.ndarray | None
-    ) -> tuple[jnp.ndarray, jnp.ndarray]:
+        self,
+        points_enc: jnp.ndarray,
+        viewdirs_enc: jnp.ndarray | None,
+        density_only: bool = False,
+    ) -> tuple[jnp.ndarray, jnp.ndarray] | jnp.ndarray:
         """Evaluates the field at every sample of a batch of rays.
 
         points_enc: [batch, num_samples, dx] float32, encoded sample positions.
         viewdirs_enc: [batch, dd] float32, encoded unit view direction per ray, or
-          None when use_viewdirs is off.
+          None when use_viewdirs is off (or density_only).
+        density_only: skip the colour branch (the occupancy grid's queries).
         Returns: raw_rgb [batch, num_samples, 3] and raw_density
-          [batch, num_samples], float32, both before their activations.
+          [batch, num_samples], float32, both before their activations; only
+          raw_density with density_only.
         """
         dense = functools.partial(Dense, compute_dtype=self.compute_dtype)
 
@@ -158,6 +163,8 @@ class NerfMLP(nn.Module):
             skip = i == self.skip_layer and i < self.net_depth - 1
             layer_inputs = (inputs, x) if skip else (x,)
         raw_density = dense(1, name="density")(*layer_inputs)[..., 0]
+        if density_only:
+            return raw_density.reshape(batch, num_samples)
         if self.use_viewdirs:
             feature = dense(self.net_width, name="feature")(*layer_inputs)
             # Dense(concat([feature, dir])) split into two matmuls: the direction
@@ -189,14 +196,18 @@ def make_mlp(config: Config) -> NerfMLP:
 
 
 def init_params(key: jax.Array, config: Config) -> Params:
-    """Parameters of the coarse (and, with fine samples, the fine) network.
+    """Parameters of the coarse (and, with fine samples, the fine) network, or of the
+    occupancy sampler's one network.
 
-    Returns: {"coarse": ..., "fine": ...} (no "fine" when num_fine_samples is 0).
+    Returns: {"coarse": ..., "fine": ...} (no "fine" when num_fine_samples is 0);
+      {"field": ...} with the occupancy sampler.
     """
     mlp = make_mlp(config)
     points = jnp.zeros((1, 1, encoding.encoded_size(3, config.num_freqs_xyz, config.include_input)))
     dirs = jnp.zeros((1, encoding.encoded_size(3, config.num_freqs_dir, config.include_input)))
     coarse_key, fine_key = jax.random.split(key)
+    if config.sampler == "occupancy":
+        return {"field": mlp.init(coarse_key, points, dirs)["params"]}
     params = {"coarse": mlp.init(coarse_key, points, dirs)["params"]}
     if config.num_fine_samples > 0:
         params["fine"] = mlp.init(fine_key, points, dirs)["params"]
@@ -294,6 +305,66 @@ def render_rays(
     return [coarse, fine]
 
 
+def packed_field(params: Params, rays: Rays, config: Config) -> marching.Field:
+    """The occupancy sampler's network as a function of packed samples of `rays`.
+
+    params: the network's parameters (init_params(...)["field"]).
+    rays: Rays [batch]; the field maps (ray_index [S], t [S]) to (rgb [S, 3] after the
+      sigmoid, raw density [S]); ray indices past the batch (unused slots) are clipped.
+    """
+    mlp = make_mlp(config)
+    batch = rays.origins.shape[0]
+    viewdirs_enc = None
+    if config.use_viewdirs:  # Encoded once per ray, gathered per sample.
+        viewdirs_enc = encoding.positional_encoding(
+            rays.viewdirs, config.num_freqs_dir, config.include_input
+        )
+
+    def field(ray_index: jnp.ndarray, t: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+        rows = jnp.minimum(ray_index, batch - 1)
+        points = rays.origins[rows] + t[:, None] * rays.directions[rows]
+        points_enc = encoding.positional_encoding(
+            points, config.num_freqs_xyz, config.include_input
+        )
+        dirs = None if viewdirs_enc is None else viewdirs_enc[rows]
+        raw_rgb, raw_density = mlp.apply({"params": params}, points_enc[:, None, :], dirs)
+        return jax.nn.sigmoid(raw_rgb[:, 0]), raw_density[:, 0]
+
+    return field
+
+
+# Points per call of the density network in grid updates (bounds their memory).
+_DENSITY_QUERY_CHUNK = 16384
+
+
+def density_at(params: Params, points: jnp.ndarray, config: Config) -> jnp.ndarray:
+    """The network's density (ReLU, no noise) at points [n, 3] -> [n] float32, in chunks.
+
+    Non-finite values (a diverging network) read as 0, so they cannot poison the grid.
+    """
+    mlp = make_mlp(config)
+    count = points.shape[0]
+    chunk = min(count, _DENSITY_QUERY_CHUNK)
+    padded = -(-count // chunk) * chunk
+    points = jnp.concatenate([points, jnp.zeros((padded - count, 3), points.dtype)])
+
+    def query(piece: jnp.ndarray) -> jnp.ndarray:
+        enc = encoding.positional_encoding(piece, config.num_freqs_xyz, config.include_input)
+        raw = mlp.apply({"params": params}, enc[:, None, :], None, density_only=True)
+        return rendering.density_from_raw(raw[:, 0])
+
+    density = jax.lax.map(query, points.reshape(-1, chunk, 3)).reshape(-1)[:count]
+    return jnp.where(jnp.isfinite(density), density, 0.0)
+
+
+def samples_per_ray(config: Config) -> int:
+    """Network evaluations per ray a training batch is sized for (for grouping and
+    memory): coarse + fine samples, or the occupancy sampler's budget."""
+    if config.sampler == "occupancy":
+        return config.samples_per_ray
+    return config.num_coarse_samples + config.num_fine_samples
+
+
 def group_size(batch: int, config: Config, num_devices: int = 1) -> int:
     """Rays per group when `batch` rays are processed group by group.
 
@@ -305,8 +376,7 @@ def group_size(batch: int, config: Config, num_devices: int = 1) -> int:
     if target == 0:
         if jax.default_backend() != "cpu":
             return batch
-        samples = config.num_coarse_samples + config.num_fine_samples
-        target = max(1, CPU_SAMPLES_PER_GROUP // samples)
+        target = max(1, CPU_SAMPLES_PER_GROUP // samples_per_ray(config))
     target = max(target, num_devices)
     fits = [g for g in range(num_devices, min(target, batch) + 1, num_devices) if batch % g == 0]
     return max(fits) if fits else batch
@@ -336,8 +406,19 @@ def from_groups(tree: Any) -> Any:
 
 @functools.partial(jax.jit, static_argnames=("config", "mesh"))
 def _render_chunk(
-    params: Params, rays: Rays, config: Config, mesh: Mesh | None = None
+    params: Params,
+    rays: Rays,
+    config: Config,
+    mesh: Mesh | None = None,
+    occupied: jnp.ndarray | None = None,
 ) -> tuple[jnp.ndarray, ...]:
+    if config.sampler == "occupancy":
+        field = packed_field(params["field"], rays, config)
+        result = marching.render_rounds(field, rays, occupied, config)
+        outputs = (result.rgb, result.depth, result.disparity, result.acc, result.num_samples)
+        if mesh is not None:
+            outputs = parallel.constrain_replicated(outputs, mesh)
+        return outputs
     num_devices = 1 if mesh is None else mesh.size
     num_groups = rays.origins.shape[0] // group_size(rays.origins.shape[0], config, num_devices)
 
@@ -400,7 +481,14 @@ def auto_chunk(num_rays: int, config: Config, num_devices: int = 1) -> int:
     budget = int(free_memory_bytes() * _RENDER_MEMORY_FRACTION)
     samples = config.num_coarse_samples + config.num_fine_samples
     group = group_size(MAX_AUTO_CHUNK, config, num_devices)
-    if group < MAX_AUTO_CHUNK:  # Grouped (CPU): one group's activations at a time.
+    if config.sampler == "occupancy":
+        # The march of every ray is held at once (distances, masks, its step table);
+        # a round's samples are bounded by marching.RENDER_ROUND_SAMPLES.
+        group = num_devices
+        rounds = marching.RENDER_ROUND_SAMPLES * render_sample_bytes(config)
+        per_ray = 24 * marching.num_march_steps(config) + _RAY_IO_BYTES
+        largest = (budget - rounds) // per_ray
+    elif group < MAX_AUTO_CHUNK:  # Grouped (CPU): one group's activations at a time.
         largest = (budget - group * samples * render_sample_bytes(config)) // _RAY_IO_BYTES
     else:  # The whole chunk at once: every ray holds its samples' activations.
         group = num_devices
@@ -412,7 +500,12 @@ def auto_chunk(num_rays: int, config: Config, num_devices: int = 1) -> int:
 
 
 def render_image(
-    params: Params, rays: Rays, config: Config, chunk: int = 0, mesh: Mesh | None = None
+    params: Params,
+    rays: Rays,
+    config: Config,
+    chunk: int = 0,
+    mesh: Mesh | None = None,
+    grid: Any = None,
 ) -> dict[str, np.ndarray]:
     """Renders rays of any leading shape deterministically, chunk rays at a time.
 
@@ -425,9 +518,17 @@ def render_image(
     chunk: rays per chunk; 0: auto_chunk (from the free memory).
     mesh: None: render on the default device. Else each chunk is split along rays
       over the mesh's devices (chunk must divide by their count) and gathered.
+    grid: the run's grid.OccupancyGrid (train state), needed by the occupancy sampler.
     Returns: {"rgb": [..., 3], "depth": [...], "disparity": [...], "acc": [...]}
-      numpy float32 arrays of the final (fine, or coarse when there is none) pass.
+      numpy float32 arrays of the final (fine, or coarse when there is none) pass;
+      with the occupancy sampler also "samples" [...] int32, the network evaluations
+      spent on each ray.
     """
+    occupied = None
+    if config.sampler == "occupancy":
+        if grid is None:
+            raise ValueError("The occupancy sampler renders with the run's grid: pass grid=.")
+        occupied = grid.occupied
     shape = rays.origins.shape[:-1]
     flat = jax.tree.map(lambda x: np.asarray(x).reshape(-1, x.shape[-1]), rays)
     num_rays = flat.origins.shape[0]
@@ -441,17 +542,22 @@ def render_image(
     if mesh is not None:
         parallel.check_divides("chunk", chunk, mesh)
         params = parallel.replicate(params, mesh)
+        if occupied is not None:
+            occupied = parallel.replicate(occupied, mesh)
     for start in range(0, num_rays + padding, chunk):
         piece = Rays(*(x[start : start + chunk] for x in flat))
         if mesh is not None:
             piece = parallel.shard_rows(piece, mesh)
-        outputs.append(jax.device_get(_render_chunk(params, piece, compile_config, mesh)))
-    rgb, depth, disparity, acc = (
-        np.concatenate(parts)[:num_rays] for parts in zip(*outputs, strict=True)
-    )
-    return {
-        "rgb": rgb.reshape(*shape, 3),
-        "depth": depth.reshape(shape),
-        "disparity": disparity.reshape(shape),
-        "acc": acc.reshape(shape),
+        outputs.append(
+            jax.device_get(_render_chunk(params, piece, compile_config, mesh, occupied))
+        )
+    parts = [np.concatenate(pieces)[:num_rays] for pieces in zip(*outputs, strict=True)]
+    image = {
+        "rgb": parts[0].reshape(*shape, 3),
+        "depth": parts[1].reshape(shape),
+        "disparity": parts[2].reshape(shape),
+        "acc": parts[3].reshape(shape),
     }
+    if len(parts) > 4:
+        image["samples"] = parts[4].reshape(shape)
+    return image

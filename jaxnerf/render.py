@@ -65,11 +65,13 @@ def render_path(
     chunk: int | None = None,
     out_root: str | pathlib.Path | None = None,
     downscale: int = 1,
+    grid=None,
 ) -> pathlib.Path:
     """Renders the run's camera path; returns the folder with frames and videos.
 
     downscale: render frames this many times smaller than the training images
       (same field of view), for quick previews on a CPU.
+    grid: the run's occupancy grid (train state), for the occupancy sampler.
     """
     split = datasets.load_split(config, "train")
     name, poses = path_poses(config, split, num_frames)
@@ -86,7 +88,7 @@ def render_path(
     start = time.perf_counter()
     for i, pose in enumerate(poses):
         rays = datasets.camera_rays(height, width, focal, pose, config)
-        out = model.render_image(params, rays, config, chunk or config.chunk, mesh)
+        out = model.render_image(params, rays, config, chunk or config.chunk, mesh, grid)
         depth = colorize((out["depth"] - near) / (far - near)) * out["acc"][..., None]
         frames = {"rgb": out["rgb"], "depth": depth, "acc": out["acc"]}
         for key, frame in frames.items():
@@ -134,6 +136,7 @@ def main(argv: list[str]) -> None:
         FLAGS.fps,
         FLAGS.chunk,
         downscale=FLAGS.downscale,
+        grid=state.grid,
     )
 
 

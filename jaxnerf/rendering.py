@@ -94,3 +94,89 @@ def volume_render(
     depth = jnp.clip(depth, t_vals[..., 0], t_vals[..., -1])
     disparity = 1.0 / jnp.maximum(depth, 1e-10)
     return RenderResult(color, depth, disparity, acc, weights)
+
+
+def segmented_cumsum(values: jnp.ndarray, segment_ids: jnp.ndarray) -> jnp.ndarray:
+    """Inclusive cumulative sums that restart at every new segment.
+
+    values: [n] float32.
+    segment_ids: [n] int32, non-decreasing (each segment contiguous).
+    Returns: [n] float32; element i sums values j <= i of i's segment. A scan over
+    (value, starts-a-segment) pairs: no sum crosses a segment, so a ray's transmittance
+    does not lose precision to the optical depth of the rays before it.
+    """
+    starts = jnp.concatenate([jnp.ones((1,), bool), segment_ids[1:] != segment_ids[:-1]])
+
+    def combine(left, right):
+        left_sum, left_start = left
+        right_sum, right_start = right
+        return jnp.where(right_start, right_sum, left_sum + right_sum), left_start | right_start
+
+    sums, _ = jax.lax.associative_scan(combine, (values, starts))
+    return sums
+
+
+class PackedRender(NamedTuple):
+    """What packed samples composite to, per ray (before any background).
+
+    rgb: [num_rays, 3] float32, sum of weight * colour.
+    acc: [num_rays] float32, sum of the weights.
+    depth_sum: [num_rays] float32, sum of weight * t.
+    optical_depth: [num_rays] float32, the optical depth accumulated along each ray,
+      start included (the transmittance behind the samples is exp(-optical_depth)).
+    weights: [num_samples] float32, the contribution of each sample.
+    """
+
+    rgb: jnp.ndarray
+    acc: jnp.ndarray
+    depth_sum: jnp.ndarray
+    optical_depth: jnp.ndarray
+    weights: jnp.ndarray
+
+
+def composite_packed(
+    rgb: jnp.ndarray,
+    density: jnp.ndarray,
+    t_vals: jnp.ndarray,
+    step_length: jnp.ndarray | float,
+    ray_index: jnp.ndarray,
+    valid: jnp.ndarray,
+    num_rays: int,
+    start_optical_depth: jnp.ndarray | None = None,
+) -> PackedRender:
+    """Composites samples packed ray after ray (sampling.PackedSamples).
+
+    Each sample stands for a segment of step_length world units around it (the
+    midpoint rule of uniform march steps); skipped steps have density 0, so this is
+    the dense quadrature of the ray with empty space left out.
+
+    rgb: [num_samples, 3] float32, colour of each sample.
+    density: [num_samples] float32, sigma of each sample.
+    t_vals: [num_samples] float32, distance of each sample along its ray.
+    step_length: scalar or [num_samples] float32, world length of each sample's segment.
+    ray_index: [num_samples] int32, non-decreasing; num_rays marks an unused slot.
+    valid: [num_samples] bool; invalid slots contribute nothing.
+    start_optical_depth: [num_rays] float32 optical depth in front of the samples
+      (rendering in rounds), or None (zero).
+    Returns: PackedRender.
+    """
+    optical = jnp.where(valid, density * step_length, 0.0)
+    before = segmented_cumsum(optical, ray_index) - optical
+    if start_optical_depth is not None:
+        start = jnp.concatenate([start_optical_depth, jnp.zeros((1,), jnp.float32)])
+        before = before + start[ray_index]
+    weights = jnp.where(valid, jnp.exp(-before) * (1.0 - jnp.exp(-optical)), 0.0)
+
+    def per_ray(x: jnp.ndarray) -> jnp.ndarray:
+        return jax.ops.segment_sum(x, ray_index, num_rays + 1, indices_are_sorted=True)[:num_rays]
+
+    optical_depth = per_ray(optical)
+    if start_optical_depth is not None:
+        optical_depth = optical_depth + start_optical_depth
+    return PackedRender(
+        rgb=per_ray(weights[:, None] * rgb),
+        acc=per_ray(weights),
+        depth_sum=per_ray(weights * t_vals),
+        optical_depth=optical_depth,
+        weights=weights,
+    )

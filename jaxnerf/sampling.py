@@ -1,9 +1,12 @@
-"""Where to evaluate the field along each ray: stratified and importance samples.
+"""Where to evaluate the field along each ray: stratified and importance samples, and
+the uniform march steps of the occupancy sampler compacted into fixed budgets.
 
 The functions take their random draws as arrays (None: the deterministic samples of
 evaluation), so a batch can be processed in groups of rays with the draws of the
 whole batch; model.draw_noise makes them from a key.
 """
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -101,3 +104,88 @@ def fine_samples(
     t_vals = jnp.sort(jnp.concatenate([coarse_t_vals, new_t], axis=-1), axis=-1)
     # The fine samples are positions, not a path for gradients into the coarse net.
     return jax.lax.stop_gradient(t_vals)
+
+
+# The occupancy sampler: uniform march steps, the occupied ones compacted.
+
+
+def march_distances(
+    t_start: jnp.ndarray, step_t: jnp.ndarray, num_steps: int, jitter: jnp.ndarray | None
+) -> jnp.ndarray:
+    """Distances of uniform march steps along each ray: t_start + (k + u) step_t.
+
+    t_start: [batch] float32, where each ray enters the marched interval.
+    step_t: [batch] float32, the step in units of t (world step / direction length).
+    jitter: [batch] uniform draws u in [0, 1) (training), or None: u = 0.5, the
+      middle of each step.
+    Returns: [batch, num_steps] float32, increasing.
+    """
+    offset = 0.5 if jitter is None else jitter[:, None]
+    steps = jnp.arange(num_steps, dtype=jnp.float32)[None, :] + offset
+    return t_start[:, None] + steps * step_t[:, None]
+
+
+class PackedSamples(NamedTuple):
+    """Samples of a batch of rays packed into a fixed budget, ray after ray.
+
+    ray_index: [budget] int32, the ray of each sample; non-decreasing, so a ray's
+      samples are contiguous and in march order. An unused slot holds num_rays
+      (pack_samples) or the ray of its row (first_samples_per_ray).
+    step_index: [budget] int32, the march step of each sample (0 for unused slots).
+    valid: [budget] bool, whether the slot holds a sample.
+    ray_fits: [num_rays] bool, whether all of the ray's kept samples are in the pack.
+    """
+
+    ray_index: jnp.ndarray
+    step_index: jnp.ndarray
+    valid: jnp.ndarray
+    ray_fits: jnp.ndarray
+
+
+def pack_samples(keep: jnp.ndarray, budget: int) -> PackedSamples:
+    """Packs the kept march steps of a batch into one budget, whole rays only.
+
+    Rays are taken in order while all of their kept steps fit; a ray that does not
+    fit contributes no sample (its ray_fits is False), so every packed ray is
+    complete. Rays with no kept step cost nothing.
+
+    keep: [num_rays, num_steps] bool.
+    Returns: PackedSamples with `budget` slots.
+    """
+    num_rays, num_steps = keep.shape
+    counts = jnp.sum(keep, axis=-1, dtype=jnp.int32)
+    fits = jnp.cumsum(counts) <= budget
+    flat = (keep & fits[:, None]).reshape(-1)
+    (index,) = jnp.nonzero(flat, size=budget, fill_value=num_rays * num_steps)
+    valid = index < num_rays * num_steps
+    ray_index = jnp.where(valid, index // num_steps, num_rays).astype(jnp.int32)
+    step_index = jnp.where(valid, index % num_steps, 0).astype(jnp.int32)
+    return PackedSamples(ray_index, step_index, valid, fits)
+
+
+def first_samples_per_ray(keep: jnp.ndarray, per_ray: int) -> PackedSamples:
+    """The first per_ray kept march steps of every ray, as a pack of num_rays * per_ray.
+
+    A ray with more kept steps than per_ray does not fit (ray_fits False; its first
+    per_ray samples are still in the pack).
+
+    keep: [num_rays, num_steps] bool.
+    """
+    num_rays, num_steps = keep.shape
+    slot = jnp.cumsum(keep, axis=-1, dtype=jnp.int32) - 1
+    # Unkept steps and steps past per_ray go to column per_ray, which is dropped.
+    target = jnp.where(keep & (slot < per_ray), slot, per_ray)
+    rows = jnp.broadcast_to(jnp.arange(num_rays)[:, None], keep.shape)
+    steps = jnp.broadcast_to(jnp.arange(num_steps, dtype=jnp.int32), keep.shape)
+    table = jnp.full((num_rays, per_ray), num_steps, jnp.int32)
+    table = table.at[rows, target].set(steps, mode="drop")
+    valid = table < num_steps
+    # Unused slots keep their row's index, so ray_index stays non-decreasing.
+    ray_index = jnp.broadcast_to(jnp.arange(num_rays, dtype=jnp.int32)[:, None], table.shape)
+    counts = jnp.sum(keep, axis=-1)
+    return PackedSamples(
+        ray_index.reshape(-1),
+        jnp.where(valid, table, 0).reshape(-1),
+        valid.reshape(-1),
+        counts <= per_ray,
+    )

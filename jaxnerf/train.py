@@ -112,7 +112,12 @@ def check_resume_config(config: Config, saved_path: pathlib.Path) -> list[str]:
             f"{n} (saved {getattr(saved, n)!r}, now {getattr(config, n)!r})" for n in names
         )
 
-    unsafe = [n for n in changed if n not in config_lib.SAFE_TO_CHANGE_ON_RESUME]
+    safe = config_lib.SAFE_TO_CHANGE_ON_RESUME
+    if saved.sampler == "occupancy":
+        # Each group of rays has its share of the sample budget: grouping decides which
+        # rays fit, so it changes what is trained.
+        safe = safe - {"group_rays"}
+    unsafe = [n for n in changed if n not in safe]
     if unsafe:
         raise ConfigError(
             f"{saved_path.parent} was trained with a different config: {describe(unsafe)}. "
@@ -506,10 +511,16 @@ def _loop(config, until_step, stop, checkpointer, store, central_rays):
             eta = "?"
             if math.isfinite(steps_per_sec):
                 eta = datetime.timedelta(seconds=int((last_step - step) / steps_per_sec))
+            marched = ""
+            if "samples_per_ray" in row:  # The occupancy sampler's work.
+                marched = (
+                    f"  {row['samples_per_ray']:.1f} samples/ray  {row['rays_fit']:.0%} fit  "
+                    f"{row['rays_empty']:.0%} empty  grid {row['grid_occupied']:.1%}"
+                )
             print(
                 f"step {step}/{config.max_steps}  loss {row['loss']:.5f}  "
                 f"psnr {row['psnr']:.2f}  lr {row['lr']:.2e}  "
-                f"{row['rays_per_sec']:.0f} rays/s  eta {eta}",
+                f"{row['rays_per_sec']:.0f} rays/s{marched}  eta {eta}",
                 flush=True,
             )
             window_start, window_steps = time.perf_counter(), 0
@@ -538,7 +549,13 @@ def main(argv: list[str]) -> None:
         from jaxnerf import eval as eval_lib
 
         eval_lib.evaluate(
-            config, state.params, int(state.step), "test", None, config.eval_max_images
+            config,
+            state.params,
+            int(state.step),
+            "test",
+            None,
+            config.eval_max_images,
+            grid=state.grid,
         )
 
 

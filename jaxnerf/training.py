@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxnerf import model, parallel
+from jaxnerf import grid as grid_lib
+from jaxnerf import marching, model, parallel
 from jaxnerf import rays as rays_lib
 from jaxnerf.config import Config
 from jaxnerf.metrics import mse_to_psnr
@@ -19,11 +20,13 @@ from jaxnerf.metrics import mse_to_psnr
 
 @flax.struct.dataclass
 class TrainState:
-    """Everything a checkpoint holds: the step, the parameters, Adam's moments."""
+    """Everything a checkpoint holds: the step, the parameters, Adam's moments, and
+    the occupancy sampler's grid (grid.OccupancyGrid; None with the hierarchical one)."""
 
     step: jnp.ndarray
     params: Any
     opt_state: Any
+    grid: Any = None
 
 
 def learning_rate(step: jnp.ndarray | int, config: Config) -> jnp.ndarray:
@@ -50,7 +53,44 @@ def init_state(config: Config) -> TrainState:
     init_key, _ = jax.random.split(jax.random.key(config.seed))
     params = model.init_params(init_key, config)
     opt_state = make_optimizer(config).init(params)
-    return TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=opt_state)
+    grid = grid_lib.init_grid(config.grid_resolution) if config.sampler == "occupancy" else None
+    return TrainState(
+        step=jnp.asarray(0, jnp.int32), params=params, opt_state=opt_state, grid=grid
+    )
+
+
+def grid_cells_per_update(config: Config) -> int:
+    """Cells visited per grid update: --grid_update_cells, or an eighth of the grid."""
+    cells = config.grid_resolution**3
+    return min(cells, config.grid_update_cells or max(1, cells // 8))
+
+
+def updated_grid(
+    grid: grid_lib.OccupancyGrid, params: Any, step: jnp.ndarray, key: jax.Array, config: Config
+) -> grid_lib.OccupancyGrid:
+    """The grid as step `step` sees it: updated (a visit of grid_cells_per_update cells
+    by the density network, then thresholded) when step is a multiple of
+    grid_update_every, else unchanged. All cells count as occupied before
+    grid_warmup_steps. Traced; the update runs only on its steps (lax.cond).
+    """
+    box = config.grid_bounds
+    step_length = grid_lib.march_step(box, config.march_steps)
+
+    def update(grid: grid_lib.OccupancyGrid) -> grid_lib.OccupancyGrid:
+        density = grid_lib.update_grid(
+            grid.density,
+            lambda points: model.density_at(params["field"], points, config),
+            key,
+            step // config.grid_update_every,
+            grid_cells_per_update(config),
+            box,
+            config.grid_decay,
+        )
+        warm = step < config.grid_warmup_steps
+        occupied = grid_lib.occupied_cells(density, step_length, config.grid_threshold, warm)
+        return grid_lib.OccupancyGrid(density, occupied.reshape(density.shape))
+
+    return jax.lax.cond(step % config.grid_update_every == 0, update, lambda g: g, grid)
 
 
 def step_key(config: Config, step: jnp.ndarray) -> jax.Array:
@@ -123,6 +163,115 @@ def loss_and_grads(
     return loss, stats, grads
 
 
+def _occupancy_group_loss(
+    params: Any,
+    rays: rays_lib.Rays,
+    pixels: jnp.ndarray,
+    jitter: jnp.ndarray,
+    background: jnp.ndarray | None,
+    key: jax.Array,
+    occupied: jnp.ndarray,
+    config: Config,
+) -> tuple[jnp.ndarray, tuple[jnp.ndarray, ...]]:
+    """A group's summed squared error over the rays that fit, and its statistics' sums.
+
+    pixels: [group, 3] colours, or with a background [group, 3] colours, [group, 4]
+      premultiplied colours and alpha, composited here on it.
+    """
+    if background is not None:
+        pixels = pixels[:, :3] + (1.0 - pixels[:, 3:]) * background
+    noise = None
+    if config.density_noise > 0:
+        slots = rays.origins.shape[0] * config.samples_per_ray
+        noise = config.density_noise * jax.random.normal(key, (slots,))
+    field = model.packed_field(params["field"], rays, config)
+    result = marching.train_pass(field, rays, occupied, config, jitter, noise, background)
+    fits = result.fits
+    squared_error = jnp.sum(jnp.where(fits[:, None], (result.rgb - pixels) ** 2, 0.0))
+    sums = (
+        squared_error,
+        jnp.sum(fits, dtype=jnp.float32),
+        jnp.sum(jnp.where(fits, result.acc, 0.0)),
+        jnp.min(jnp.where(fits, result.acc, jnp.inf)),
+        jnp.max(jnp.where(fits, result.acc, -jnp.inf)),
+        jnp.sum(result.num_samples, dtype=jnp.float32),
+        jnp.sum(result.num_kept == 0, dtype=jnp.float32),
+    )
+    return squared_error, sums
+
+
+def occupancy_loss_and_grads(
+    params: Any,
+    occupied: jnp.ndarray,
+    key: jax.Array,
+    rays: rays_lib.Rays,
+    pixels: jnp.ndarray,
+    config: Config,
+    mesh: Any = None,
+) -> tuple[jnp.ndarray, dict[str, jnp.ndarray], Any]:
+    """loss_and_grads for the occupancy sampler: the MSE over the rays of the batch
+    whose samples fit the step's budget (marching.train_pass), group by group.
+
+    Each group of rays (model.group_size) has its share of the budget, so unlike the
+    hierarchical sampler the grouping decides which rays fit.
+    Returns: loss, {"mse_coarse" (= "mse"), "mse", "acc", "acc_min", "acc_max",
+      "samples_per_ray" (network evaluations per ray of the batch), "rays_fit" and
+      "rays_empty" (fractions of the batch that fit, and whose march kept no step)},
+      gradients.
+    """
+    batch = pixels.shape[0]
+    jitter_key, noise_key, background_key = jax.random.split(key, 3)
+    jitter = jax.random.uniform(jitter_key, (batch,))
+    background = None
+    if config.random_background:
+        background = jax.random.uniform(background_key, (batch, 3))
+    num_groups = batch // model.group_size(batch, config, 1 if mesh is None else mesh.size)
+    keys = jax.random.split(noise_key, num_groups)
+    grad_fn = jax.value_and_grad(_occupancy_group_loss, has_aux=True)
+    if num_groups == 1:
+        (_, sums), grads = grad_fn(
+            params, rays, pixels, jitter, background, keys[0], occupied, config
+        )
+    else:
+
+        def add_group(carry, group):
+            group_rays, group_pixels, group_jitter, group_background, group_key = group
+            (_, sums), grads = grad_fn(
+                params, group_rays, group_pixels, group_jitter, group_background, group_key,
+                occupied, config,
+            )  # fmt: skip
+            total_sums, total_grads = carry
+            combined = (
+                *(a + b for a, b in zip(total_sums[:3], sums[:3], strict=True)),
+                jnp.minimum(total_sums[3], sums[3]),
+                jnp.maximum(total_sums[4], sums[4]),
+                *(a + b for a, b in zip(total_sums[5:], sums[5:], strict=True)),
+            )
+            return (combined, jax.tree.map(jnp.add, total_grads, grads)), None
+
+        zero = jnp.zeros((), jnp.float32)
+        start_sums = (zero, zero, zero, jnp.asarray(jnp.inf), jnp.asarray(-jnp.inf), zero, zero)
+        groups = model.to_groups((rays, pixels, jitter, background), num_groups, mesh) + (keys,)
+        (sums, grads), _ = jax.lax.scan(
+            add_group, (start_sums, jax.tree.map(jnp.zeros_like, params)), groups
+        )
+    squared_error, num_fit, acc_sum, acc_min, acc_max, num_samples, num_empty = sums
+    scale = 1.0 / (3.0 * jnp.maximum(num_fit, 1.0))
+    grads = jax.tree.map(lambda g: g * scale, grads)
+    mse = squared_error * scale
+    stats = {
+        "mse_coarse": mse,
+        "mse": mse,
+        "acc": acc_sum / jnp.maximum(num_fit, 1.0),
+        "acc_min": acc_min,
+        "acc_max": acc_max,
+        "samples_per_ray": num_samples / batch,
+        "rays_fit": num_fit / batch,
+        "rays_empty": num_empty / batch,
+    }
+    return mse, stats, grads
+
+
 @functools.partial(
     jax.jit, static_argnames=("config", "layout"), donate_argnames=("state",)
 )  # fmt: skip
@@ -160,7 +309,16 @@ def train_step(
     else:
         rays, pixels = parallel.gather_batch(all_rays, all_pixels, index, layout)
     mesh = None if layout is None else layout.mesh
-    loss, stats, grads = loss_and_grads(state.params, render_key, rays, pixels, config, mesh)
+    grid = state.grid
+    if config.sampler == "occupancy":
+        grid_key = jax.random.fold_in(step_key(config, state.step), 1)
+        grid = updated_grid(grid, state.params, state.step, grid_key, config)
+        loss, stats, grads = occupancy_loss_and_grads(
+            state.params, grid.occupied, render_key, rays, pixels, config, mesh
+        )
+        stats["grid_occupied"] = jnp.mean(grid.occupied.astype(jnp.float32))
+    else:
+        loss, stats, grads = loss_and_grads(state.params, render_key, rays, pixels, config, mesh)
     updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     # A non-finite loss or gradient must not reach the parameters or Adam's moments:
@@ -175,7 +333,7 @@ def train_step(
     )
     stats = dict(stats, loss=loss, psnr=mse_to_psnr(stats["mse"]), finite=finite)
     stats["lr"] = learning_rate(state.step, config)
-    new_state = TrainState(step=state.step + 1, params=params, opt_state=opt_state)
+    new_state = TrainState(step=state.step + 1, params=params, opt_state=opt_state, grid=grid)
     if layout is not None:
         new_state, stats = parallel.constrain_replicated((new_state, stats), layout.mesh)
     return new_state, stats

@@ -1,0 +1,175 @@
+"""The occupancy grid: which cells of an axis-aligned box may hold matter.
+
+The grid is an array [R, R, R] of float32 densities over the box, cell (i, j, k) covering
+lo + ([i, i + 1], [j, j + 1], [k, k + 1]) * (hi - lo) / R. A cell holds -1 until the
+density network first visits it, then a running maximum with decay of the densities
+seen there (update_grid). It is thresholded into occupancy (occupied_cells) by the
+opacity of one march step, so the same grid serves any step size.
+
+Everything here is pure jax: the grid is part of the train state, updated inside the
+jitted train step, and replicated over the devices like the parameters.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import flax
+import jax
+import jax.numpy as jnp
+
+Box = tuple[tuple[float, float, float], tuple[float, float, float]]
+
+# The density stored for a cell never visited; such cells count as occupied.
+UNVISITED = -1.0
+
+
+@flax.struct.dataclass
+class OccupancyGrid:
+    """The grid of a run, part of its train state (and checkpoints).
+
+    density: [R, R, R] float32, per cell the decayed maximum of the densities seen
+      there (UNVISITED before the first visit).
+    occupied: [R, R, R] bool, the thresholded density as of the last update (all True
+      during the warm-up); what the marcher reads.
+    """
+
+    density: jnp.ndarray
+    occupied: jnp.ndarray
+
+
+def init_grid(resolution: int) -> OccupancyGrid:
+    """A grid whose cells are all unvisited, and so all occupied."""
+    shape = (resolution,) * 3
+    return OccupancyGrid(
+        density=jnp.full(shape, UNVISITED, jnp.float32), occupied=jnp.ones(shape, bool)
+    )
+
+
+def diagonal(box: Box) -> float:
+    """Length of the box's diagonal (world units)."""
+    lo, hi = box
+    return math.sqrt(sum((b - a) ** 2 for a, b in zip(lo, hi, strict=True)))
+
+
+def march_step(box: Box, march_steps: int) -> float:
+    """World distance between consecutive march samples: the diagonal / march_steps."""
+    return diagonal(box) / march_steps
+
+
+def cell_of(points: jnp.ndarray, box: Box, resolution: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The flat cell index (i * R^2 + j * R + k) of each point, and whether it is inside.
+
+    points: [..., 3] float32.
+    Returns: index [...] int32 in [0, R^3) (points outside get the nearest cell's), and
+      inside [...] bool.
+    """
+    lo, hi = jnp.asarray(box[0], jnp.float32), jnp.asarray(box[1], jnp.float32)
+    unit = (points - lo) / (hi - lo)
+    inside = jnp.all((unit >= 0.0) & (unit <= 1.0), axis=-1)
+    ijk = jnp.clip(jnp.floor(unit * resolution).astype(jnp.int32), 0, resolution - 1)
+    index = (ijk[..., 0] * resolution + ijk[..., 1]) * resolution + ijk[..., 2]
+    return index, inside
+
+
+def occupied_cells(
+    grid: jnp.ndarray, step_size: float, threshold: float, all_occupied: jnp.ndarray | bool
+) -> jnp.ndarray:
+    """Thresholds the grid into occupancy.
+
+    A visited cell is occupied when the opacity of one march step through it,
+    1 - exp(-sigma step_size), exceeds min(threshold, the mean of that opacity over the
+    visited cells): a grid whose densities are all small keeps its densest cells.
+    Unvisited cells are occupied, and so is everything while all_occupied (warm-up).
+
+    grid: [R, R, R] float32 (init_grid / update_grid).
+    all_occupied: scalar bool (may be traced).
+    Returns: [R^3] bool, flat in the order of cell_of.
+    """
+    flat = grid.reshape(-1)
+    visited = flat >= 0.0
+    opacity = 1.0 - jnp.exp(-jnp.maximum(flat, 0.0) * step_size)
+    count = jnp.maximum(jnp.sum(visited), 1)
+    mean = jnp.sum(jnp.where(visited, opacity, 0.0)) / count
+    cut = jnp.minimum(threshold, mean)
+    return ~visited | (opacity > cut) | all_occupied
+
+
+def visit_order(update_index: jnp.ndarray, cells_per_update: int, num_cells: int) -> jnp.ndarray:
+    """The cells visited by update number update_index: [cells_per_update] int32.
+
+    Update u visits the cells u M, u M + 1, ... (mod the cell count N) of a fixed
+    scrambled order (multiplication by an odd constant modulo N when N is a power of
+    two, otherwise the plain order), so every cell is visited once in ceil(N / M)
+    consecutive updates, in spread-out places.
+    """
+    cycle = -(-num_cells // cells_per_update)
+    start = (update_index % cycle) * cells_per_update
+    order = (start + jnp.arange(cells_per_update, dtype=jnp.int32)) % num_cells
+    if num_cells & (num_cells - 1) == 0:
+        # Odd multipliers permute Z / 2^n; uint32 products wrap modulo 2^32, a multiple of N.
+        scrambled = order.astype(jnp.uint32) * jnp.uint32(0x9E3779B1)
+        order = (scrambled % jnp.uint32(num_cells)).astype(jnp.int32)
+    return order
+
+
+def cell_points(
+    cells: jnp.ndarray, jitter: jnp.ndarray, box: Box, resolution: int
+) -> jnp.ndarray:
+    """Points inside cells: [M] flat cell indices, [M, 3] offsets in [0, 1) -> [M, 3]."""
+    lo, hi = jnp.asarray(box[0], jnp.float32), jnp.asarray(box[1], jnp.float32)
+    ijk = jnp.stack(
+        [cells // (resolution * resolution), (cells // resolution) % resolution, cells % resolution],
+        axis=-1,
+    ).astype(jnp.float32)
+    return lo + (ijk + jitter) / resolution * (hi - lo)
+
+
+def update_grid(
+    grid: jnp.ndarray,
+    density_fn: Callable[[jnp.ndarray], jnp.ndarray],
+    key: jax.Array,
+    update_index: jnp.ndarray,
+    cells_per_update: int,
+    box: Box,
+    decay: float,
+) -> jnp.ndarray:
+    """One grid update: the density network visits cells_per_update cells.
+
+    Each visited cell is queried at one uniformly jittered point inside it and keeps
+    max(decay * old, new) (the new density alone on its first visit).
+
+    grid: [R, R, R] float32.
+    density_fn: [M, 3] points -> [M] float32 densities (sigma >= 0), pure.
+    key: the randomness of this update (the jitter).
+    update_index: scalar int32, which block of visit_order to visit.
+    Returns: the updated [R, R, R] grid.
+    """
+    resolution = grid.shape[0]
+    num_cells = grid.size
+    cells = visit_order(update_index, min(cells_per_update, num_cells), num_cells)
+    jitter = jax.random.uniform(key, (cells.shape[0], 3))
+    density = density_fn(cell_points(cells, jitter, box, resolution))
+    flat = grid.reshape(-1)
+    old = flat[cells]
+    new = jnp.where(old < 0.0, density, jnp.maximum(decay * old, density))
+    return flat.at[cells].set(new, unique_indices=True).reshape(grid.shape)
+
+
+def ray_box_interval(
+    origins: jnp.ndarray, directions: jnp.ndarray, box: Box
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Where each ray is inside the box (slab method).
+
+    origins, directions: [batch, 3] float32 (directions need not be unit length).
+    Returns: t_enter, t_exit [batch] float32; t_enter >= t_exit when the ray misses.
+    """
+    lo, hi = jnp.asarray(box[0], jnp.float32), jnp.asarray(box[1], jnp.float32)
+    # A zero direction component gives +-inf slabs (or nan at the boundary: treated as
+    # a miss below), which is right for a ray parallel to those faces.
+    safe = jnp.where(directions == 0.0, 1e-12, directions)
+    t_lo, t_hi = (lo - origins) / safe, (hi - origins) / safe
+    t_enter = jnp.max(jnp.minimum(t_lo, t_hi), axis=-1)
+    t_exit = jnp.min(jnp.maximum(t_lo, t_hi), axis=-1)
+    return t_enter, t_exit

@@ -1,0 +1,238 @@
+"""The occupancy sampler's forward passes: rays marched through the occupancy grid,
+their occupied steps evaluated packed into fixed budgets, then composited.
+
+Each ray is clipped to the grid's box (and to [near, far]) and marched in uniform
+steps of one world length (jittered by one draw per ray in training); a step counts
+when its point lies in an occupied cell. Static shapes throughout: a ray has at most
+march_steps + 1 steps inside the box (no chord is longer than its diagonal), the kept
+steps are compacted into a budget (sampling.pack_samples), and the network sees only
+that budget, whatever the scene.
+
+- train_pass: one pass over a batch with a budget of samples_per_ray per ray on
+  average; rays whose steps do not fit sit the step out (their `fits` is False).
+- render_rounds: rendering in rounds of a fixed budget inside a lax.while_loop; each
+  round evaluates the next `window` kept steps of the rays still open, and a ray
+  closes once its transmittance falls below EARLY_STOP_TRANSMITTANCE.
+
+The network reaches this module as a `field` function of packed samples, so nothing
+here knows about parameters (jaxnerf/model.py builds the field).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxnerf import grid as grid_lib
+from jaxnerf import rendering, sampling
+from jaxnerf.config import Config
+from jaxnerf.rays import Rays
+
+# (ray_index [S] int32, t [S] float32) -> (rgb [S, 3] in [0, 1], raw density [S]);
+# ray_index may hold num_rays for unused slots (the field clips it).
+Field = Callable[[jnp.ndarray, jnp.ndarray], tuple[jnp.ndarray, jnp.ndarray]]
+
+# A ray stops being evaluated once this little light gets through (rendering only).
+EARLY_STOP_TRANSMITTANCE = 1e-4
+_STOP_OPTICAL_DEPTH = -math.log(EARLY_STOP_TRANSMITTANCE)
+# Kept steps of each open ray evaluated per rendering round.
+RENDER_WINDOW = 16
+# Samples evaluated per rendering round (fewer for small chunks).
+RENDER_ROUND_SAMPLES = 32768
+
+
+class Marched(NamedTuple):
+    """The march of a batch of rays.
+
+    t_vals: [batch, num_steps] float32, step distances along each ray.
+    keep: [batch, num_steps] bool, steps inside the interval and in an occupied cell.
+    step_length: python float, the world length of one step.
+    """
+
+    t_vals: jnp.ndarray
+    keep: jnp.ndarray
+    step_length: float
+
+
+def num_march_steps(config: Config) -> int:
+    """Steps per ray: no chord of the box is longer than march_steps steps."""
+    return config.march_steps + 1
+
+
+def march(
+    rays: Rays, occupied: jnp.ndarray, config: Config, jitter: jnp.ndarray | None
+) -> Marched:
+    """Marches rays [batch] through the grid.
+
+    occupied: [R^3] bool (grid.OccupancyGrid.occupied, flat).
+    jitter: [batch] uniform draws in [0, 1) (training) or None (step midpoints).
+    """
+    box = config.grid_bounds
+    resolution = round(occupied.size ** (1 / 3))
+    step_length = grid_lib.march_step(box, config.march_steps)
+    t_enter, t_exit = grid_lib.ray_box_interval(rays.origins, rays.directions, box)
+    t_start = jnp.maximum(t_enter, config.near)
+    t_end = jnp.minimum(t_exit, config.far)
+    step_t = step_length / jnp.linalg.norm(rays.directions, axis=-1)
+    t_vals = sampling.march_distances(t_start, step_t, num_march_steps(config), jitter)
+    points = rays.origins[:, None, :] + t_vals[..., None] * rays.directions[:, None, :]
+    cell, in_box = grid_lib.cell_of(points, box, resolution)
+    keep = (t_vals < t_end[:, None]) & in_box & occupied.reshape(-1)[cell]
+    return Marched(t_vals, keep, step_length)
+
+
+def _packed_t(t_vals: jnp.ndarray, ray_index: jnp.ndarray, step_index: jnp.ndarray):
+    rows = jnp.minimum(ray_index, t_vals.shape[0] - 1)
+    return t_vals[rows, step_index]
+
+
+class MarchedRender(NamedTuple):
+    """What a batch of marched rays renders to.
+
+    rgb: [batch, 3], depth: [batch], disparity: [batch], acc: [batch] float32 (as
+      rendering.RenderResult; depth is far for rays that gather no opacity).
+    fits: [batch] bool, whether every kept step of the ray was evaluated (training:
+      rays that do not fit are left out of the loss; rendering: always True).
+    num_samples: [batch] int32, network evaluations spent on each ray.
+    num_kept: [batch] int32, march steps of each ray in occupied cells.
+    """
+
+    rgb: jnp.ndarray
+    depth: jnp.ndarray
+    disparity: jnp.ndarray
+    acc: jnp.ndarray
+    fits: jnp.ndarray
+    num_samples: jnp.ndarray
+    num_kept: jnp.ndarray
+
+
+def _finish(
+    rgb_sum, acc, depth_sum, fits, num_samples, keep, config: Config, background=None
+) -> MarchedRender:
+    if background is not None:
+        rgb = rgb_sum + (1.0 - acc[..., None]) * background
+    else:
+        rgb = rgb_sum + (1.0 - acc[..., None]) if config.white_background else rgb_sum
+    opaque = acc > 1e-10
+    depth = jnp.where(opaque, depth_sum / jnp.where(opaque, acc, 1.0), config.far)
+    disparity = 1.0 / jnp.maximum(depth, 1e-10)
+    num_kept = jnp.sum(keep, axis=-1, dtype=jnp.int32)
+    return MarchedRender(rgb, depth, disparity, acc, fits, num_samples, num_kept)
+
+
+def train_pass(
+    field: Field,
+    rays: Rays,
+    occupied: jnp.ndarray,
+    config: Config,
+    jitter: jnp.ndarray | None,
+    density_noise: jnp.ndarray | None = None,
+    background: jnp.ndarray | None = None,
+) -> MarchedRender:
+    """The training forward pass of the occupancy sampler over rays [batch].
+
+    The kept steps go into batch * samples_per_ray slots (config.compaction:
+    'packed', one budget for the batch; 'per_ray', samples_per_ray slots per ray).
+    density_noise: [batch * samples_per_ray] noise on the raw density per slot, or None.
+    background: [batch, 3] colour behind each ray, or None (config.white_background).
+    """
+    batch = rays.origins.shape[0]
+    marched = march(rays, occupied, config, jitter)
+    if config.compaction == "packed":
+        pack = sampling.pack_samples(marched.keep, batch * config.samples_per_ray)
+    else:
+        pack = sampling.first_samples_per_ray(marched.keep, config.samples_per_ray)
+    t = _packed_t(marched.t_vals, pack.ray_index, pack.step_index)
+    rgb, raw_density = field(pack.ray_index, t)
+    density = rendering.density_from_raw(raw_density, density_noise)
+    composite = rendering.composite_packed(
+        rgb, density, t, marched.step_length, pack.ray_index, pack.valid, batch
+    )
+    num_samples = jax.ops.segment_sum(
+        pack.valid.astype(jnp.int32), pack.ray_index, batch + 1, indices_are_sorted=True
+    )[:batch]
+    return _finish(
+        composite.rgb,
+        composite.acc,
+        composite.depth_sum,
+        pack.ray_fits,
+        num_samples,
+        marched.keep,
+        config,
+        background,
+    )
+
+
+def render_rounds(
+    field: Field,
+    rays: Rays,
+    occupied: jnp.ndarray,
+    config: Config,
+    window: int = RENDER_WINDOW,
+    round_samples: int = RENDER_ROUND_SAMPLES,
+) -> MarchedRender:
+    """Deterministic rendering of rays [batch], in rounds with early ray termination.
+
+    Each round takes the next `window` kept steps of every open ray (one whose kept
+    steps are not exhausted and whose transmittance is still above
+    EARLY_STOP_TRANSMITTANCE), packs whole windows into round_samples slots (rays
+    that do not fit wait for a later round), evaluates them and composites them
+    behind what the ray has gathered so far. The loop ends when no ray is open; each
+    round advances at least the first open ray, so it ends.
+    """
+    batch = rays.origins.shape[0]
+    marched = march(rays, occupied, config, None)
+    num_steps = marched.keep.shape[1]
+    # Per ray, its kept step indices first (in march order): [batch, num_steps].
+    table = sampling.first_samples_per_ray(marched.keep, num_steps).step_index
+    table = table.reshape(batch, num_steps)
+    counts = jnp.sum(marched.keep, axis=-1, dtype=jnp.int32)
+    budget = max(window, min(batch * window, round_samples))
+    offsets = jnp.arange(window, dtype=jnp.int32)
+
+    def is_open(position, optical_depth):
+        return (position < counts) & (optical_depth < _STOP_OPTICAL_DEPTH)
+
+    def cond(carry):
+        position, optical_depth = carry[0], carry[1]
+        return jnp.any(is_open(position, optical_depth))
+
+    def body(carry):
+        position, optical_depth, rgb_sum, acc, depth_sum, num_samples = carry
+        slot = position[:, None] + offsets
+        in_window = is_open(position, optical_depth)[:, None] & (slot < counts[:, None])
+        pack = sampling.pack_samples(in_window, budget)
+        rows = jnp.minimum(pack.ray_index, batch - 1)
+        steps = table[rows, jnp.minimum(position[rows] + pack.step_index, num_steps - 1)]
+        t = marched.t_vals[rows, steps]
+        rgb, raw_density = field(pack.ray_index, t)
+        composite = rendering.composite_packed(
+            rgb,
+            rendering.density_from_raw(raw_density),
+            t,
+            marched.step_length,
+            pack.ray_index,
+            pack.valid,
+            batch,
+            start_optical_depth=optical_depth,
+        )
+        taken = jnp.where(pack.ray_fits, jnp.sum(in_window, axis=-1, dtype=jnp.int32), 0)
+        return (
+            position + taken,
+            composite.optical_depth,
+            rgb_sum + composite.rgb,
+            acc + composite.acc,
+            depth_sum + composite.depth_sum,
+            num_samples + taken,
+        )
+
+    zeros = jnp.zeros((batch,), jnp.float32)
+    start = (jnp.zeros((batch,), jnp.int32), zeros, jnp.zeros((batch, 3)), zeros, zeros,
+             jnp.zeros((batch,), jnp.int32))  # fmt: skip
+    _, _, rgb_sum, acc, depth_sum, num_samples = jax.lax.while_loop(cond, body, start)
+    fits = jnp.ones((batch,), bool)
+    return _finish(rgb_sum, acc, depth_sum, fits, num_samples, marched.keep, config)

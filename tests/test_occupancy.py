@@ -1,0 +1,333 @@
+"""The occupancy sampler: grid updates, marching, compaction and compositing, against
+dense quadrature and closed forms."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnerf import grid as grid_lib
+from jaxnerf import marching, rendering, sampling, training
+from jaxnerf.config import Config
+from jaxnerf.errors import ConfigError
+from jaxnerf.rays import Rays, unit_vectors
+
+BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+
+
+def _config(**changes):
+    values = dict(
+        sampler="occupancy",
+        grid_box="1",
+        grid_resolution=4,
+        march_steps=40,
+        samples_per_ray=64,
+        near=0.5,
+        far=6.0,
+        white_background=False,
+    )
+    values.update(changes)
+    return Config(**values).validate()
+
+
+def _rays(num_rays, seed=0):
+    """Rays from a sphere of radius 3 towards points near the origin."""
+    rng = np.random.default_rng(seed)
+    origins = rng.normal(size=(num_rays, 3))
+    origins = 3.0 * origins / np.linalg.norm(origins, axis=-1, keepdims=True)
+    targets = rng.uniform(-0.6, 0.6, size=(num_rays, 3))
+    # Not unit length, as camera rays are not: t is then not the world distance.
+    directions = (targets - origins) / rng.uniform(2.0, 4.0, size=(num_rays, 1))
+    directions = jnp.asarray(directions, jnp.float32)
+    return Rays(jnp.asarray(origins, jnp.float32), directions, unit_vectors(directions))
+
+
+def _analytic_field(theta, rays, density_scale=1.0):
+    """A smooth field with parameters theta: density and colour from sines of the point."""
+
+    def field(ray_index, t):
+        rows = jnp.minimum(ray_index, rays.origins.shape[0] - 1)
+        points = rays.origins[rows] + t[:, None] * rays.directions[rows]
+        features = jnp.sin(points @ theta["w"] + theta["b"])
+        raw_density = density_scale * (4.0 * features[:, 0] + 2.0)
+        rgb = jax.nn.sigmoid(features[:, 1:4] + rays.viewdirs[rows])
+        return rgb, raw_density
+
+    return field
+
+
+def _theta():
+    rng = np.random.default_rng(1)
+    return {
+        "w": jnp.asarray(rng.normal(size=(3, 4)), jnp.float32),
+        "b": jnp.asarray(rng.normal(size=(4,)), jnp.float32),
+    }
+
+
+def _dense_reference(theta, rays, marched, config):
+    """Dense quadrature of the same march: every step inside the box and [near, far]."""
+    field = _analytic_field(theta, rays)
+    batch, steps = marched.t_vals.shape
+    rows = jnp.repeat(jnp.arange(batch), steps)
+    rgb, raw = field(rows, marched.t_vals.reshape(-1))
+    inside = marched.keep  # All cells occupied: keep is "inside the interval".
+    density = jnp.where(inside, jax.nn.relu(raw.reshape(batch, steps)), 0.0)
+    # One extra step of zero density makes every real step's interval one step long
+    # (volume_render treats the last interval as infinite).
+    step_t = marched.t_vals[:, -1:] - marched.t_vals[:, -2:-1]
+    t_vals = jnp.concatenate([marched.t_vals, marched.t_vals[:, -1:] + step_t], axis=-1)
+    density = jnp.concatenate([density, jnp.zeros((batch, 1))], axis=-1)
+    rgb = jnp.concatenate([rgb.reshape(batch, steps, 3), jnp.zeros((batch, 1, 3))], axis=1)
+    return rendering.volume_render(rgb, density, t_vals, rays.directions, False)
+
+
+def test_all_occupied_march_equals_dense_quadrature_forward_and_gradients():
+    config = _config()
+    rays = _rays(48)
+    occupied = jnp.ones((4**3,), bool)
+    jitter = jax.random.uniform(jax.random.key(3), (48,))
+    marched = marching.march(rays, occupied, config, jitter)
+    assert bool(jnp.any(marched.keep)) and not bool(jnp.all(marched.keep))
+
+    def dense(theta):
+        result = _dense_reference(theta, rays, marched, config)
+        return result.rgb, result.acc
+
+    def packed(theta, compaction):
+        cfg = dataclasses.replace(config, compaction=compaction)
+        result = marching.train_pass(_analytic_field(theta, rays), rays, occupied, cfg, jitter)
+        assert bool(jnp.all(result.fits))
+        return result.rgb, result.acc
+
+    theta = _theta()
+    dense_rgb, dense_acc = dense(theta)
+    assert float(dense_acc.max()) > 0.5  # Some rays gather real opacity.
+    for compaction in ("packed", "per_ray"):
+        rgb, acc = packed(theta, compaction)
+        np.testing.assert_allclose(rgb, dense_rgb, atol=2e-5)
+        np.testing.assert_allclose(acc, dense_acc, atol=2e-5)
+
+        def loss_dense(theta):
+            rgb, acc = dense(theta)
+            return jnp.sum(rgb**2) + jnp.sum(acc)
+
+        def loss_packed(theta, compaction=compaction):
+            rgb, acc = packed(theta, compaction)
+            return jnp.sum(rgb**2) + jnp.sum(acc)
+
+        grads_dense = jax.grad(loss_dense)(theta)
+        grads_packed = jax.grad(loss_packed)(theta)
+        for key in theta:
+            np.testing.assert_allclose(grads_packed[key], grads_dense[key], rtol=1e-4, atol=1e-4)
+
+
+def test_render_rounds_equal_one_pass_up_to_early_termination():
+    config = _config()
+    rays = _rays(40, seed=2)
+    occupied = jnp.ones((4**3,), bool)
+    field = _analytic_field(_theta(), rays, density_scale=10.0)
+    whole = marching.train_pass(field, rays, occupied, config, None)
+    # Small windows and budgets force many rounds, rays waiting for room.
+    rounds = marching.render_rounds(field, rays, occupied, config, window=3, round_samples=16)
+    stop = marching.EARLY_STOP_TRANSMITTANCE
+    np.testing.assert_allclose(rounds.acc, whole.acc, atol=2 * stop)
+    np.testing.assert_allclose(rounds.rgb, whole.rgb, atol=2 * stop)
+    # Rays stop early: fewer evaluations than kept steps where the ray turned opaque.
+    opaque = np.asarray(whole.acc) > 1 - stop
+    assert opaque.any()
+    assert np.all(np.asarray(rounds.num_samples)[opaque] < np.asarray(whole.num_kept)[opaque])
+    assert np.all(rounds.num_samples <= rounds.num_kept)
+
+
+def test_one_occupied_cell_holds_every_sample_and_a_slab_gives_the_closed_form():
+    # Box [-1, 1]^3 in 4^3 cells of side 0.5: occupy cell (1, 2, 1), x in [-0.5, 0],
+    # y in [0, 0.5], z in [-0.5, 0].
+    config = _config(march_steps=400, samples_per_ray=64)
+    occupied = jnp.zeros((4, 4, 4), bool).at[1, 2, 1].set(True).reshape(-1)
+    # Rays along +x through the cell at several (y, z) inside it, and one that misses.
+    ys, zs = [0.1, 0.25, 0.4, 0.25], [-0.4, -0.25, -0.1, 0.3]
+    origins = jnp.asarray([[-3.0, y, z] for y, z in zip(ys, zs, strict=True)], jnp.float32)
+    directions = jnp.asarray([[2.0, 0.0, 0.0]] * 4, jnp.float32)
+    rays = Rays(origins, directions, unit_vectors(directions))
+    sigma = 3.0
+
+    seen = []
+
+    def slab(ray_index, t):
+        rows = jnp.minimum(ray_index, 3)
+        points = rays.origins[rows] + t[:, None] * rays.directions[rows]
+        seen.append((points, ray_index))
+        return jnp.full((t.shape[0], 3), 0.5), jnp.full(t.shape, sigma)
+
+    jitter = jax.random.uniform(jax.random.key(0), (4,))
+    result = marching.train_pass(slab, rays, occupied, config, jitter)
+    points, ray_index = seen[-1]
+    pack = sampling.pack_samples(marching.march(rays, occupied, config, jitter).keep, 4 * 64)
+    used = np.asarray(pack.valid)
+    inside = np.asarray(points)[used]
+    assert len(inside) > 0
+    assert np.all((inside[:, 0] >= -0.5) & (inside[:, 0] <= 0.0))
+    assert np.all((inside[:, 1] >= 0.0) & (inside[:, 1] <= 0.5))
+    assert np.all((inside[:, 2] >= -0.5) & (inside[:, 2] <= 0.0))
+    step = grid_lib.march_step(BOX, config.march_steps)
+    counts = np.asarray(result.num_samples)
+    # Closed form over the steps taken, and over the cell's true chord of 0.5.
+    np.testing.assert_allclose(result.acc, 1 - np.exp(-sigma * counts * step), rtol=1e-5)
+    for acc, count in zip(np.asarray(result.acc)[:3], counts[:3], strict=True):
+        assert abs(count * step - 0.5) <= step + 1e-6
+        assert abs(acc - (1 - math.exp(-sigma * 0.5))) <= sigma * step
+    assert counts[3] == 0 and float(result.acc[3]) == 0.0
+
+
+def test_grid_update_marks_the_cells_of_a_known_density_field():
+    resolution = 16
+    radius = 0.5
+
+    def ball(points):
+        return jnp.where(jnp.linalg.norm(points, axis=-1) < radius, 50.0, 0.0)
+
+    cells_per_update = resolution**3 // 4
+    grid = grid_lib.init_grid(resolution).density
+    key = jax.random.key(0)
+    for update in range(4):  # Four updates visit every cell once.
+        grid = grid_lib.update_grid(
+            grid, ball, jax.random.fold_in(key, update), update, cells_per_update, BOX, 0.9
+        )
+    assert bool(jnp.all(grid >= 0))  # Every cell visited.
+    step = grid_lib.march_step(BOX, 256)
+    occupied = np.asarray(grid_lib.occupied_cells(grid, step, 0.01, False)).reshape((resolution,) * 3)
+    # Cell corners' distances from the centre decide which cells must be in or out.
+    edges = np.linspace(-1, 1, resolution + 1)
+    centre = (edges[:-1] + edges[1:]) / 2
+    half_diagonal = math.sqrt(3) * (edges[1] - edges[0]) / 2
+    distance = np.linalg.norm(np.stack(np.meshgrid(centre, centre, centre, indexing="ij"), -1), axis=-1)
+    assert np.all(occupied[distance + half_diagonal < radius])
+    assert not np.any(occupied[distance - half_diagonal > radius])
+    assert occupied.mean() < 0.2
+
+    # Decay: where the field empties, a cell keeps decay * its old density per visit,
+    # and falls under the cut; the new matter is marked.
+    centre_moved = jnp.asarray([0.6, 0.6, 0.6])
+
+    def moved(points):
+        return jnp.where(jnp.linalg.norm(points - centre_moved, axis=-1) < 0.3, 50.0, 0.0)
+
+    decayed = grid
+    for update in range(4):
+        decayed = grid_lib.update_grid(decayed, moved, key, update, cells_per_update, BOX, 0.9)
+    old_only = (distance + half_diagonal < radius) & (
+        np.linalg.norm(
+            np.stack(np.meshgrid(centre, centre, centre, indexing="ij"), -1) - 0.6, axis=-1
+        ) - half_diagonal > 0.3
+    )
+    np.testing.assert_allclose(np.asarray(decayed)[old_only], 0.9 * np.asarray(grid)[old_only])
+    for update in range(4, 4 * 60):
+        decayed = grid_lib.update_grid(decayed, moved, key, update, cells_per_update, BOX, 0.9)
+    now = np.asarray(grid_lib.occupied_cells(decayed, step, 0.01, False)).reshape(occupied.shape)
+    assert not np.any(now[old_only]) and np.any(now)
+
+
+def test_unvisited_cells_and_the_warm_up_count_as_occupied(tiny_config):
+    grid = grid_lib.init_grid(8)
+    assert bool(jnp.all(grid.occupied))
+    density = grid.density.at[0, 0, 0].set(0.0)
+    occupied = grid_lib.occupied_cells(density, 0.01, 0.01, False)
+    assert not bool(occupied[0]) and bool(jnp.all(occupied[1:]))
+    assert bool(jnp.all(grid_lib.occupied_cells(jnp.zeros((8, 8, 8)), 0.01, 0.01, True)))
+
+    # updated_grid: the network visits cells on update steps only; all cells stay
+    # occupied through the warm-up, whatever the network says.
+    config = dataclasses.replace(
+        tiny_config, sampler="occupancy", grid_resolution=8, grid_update_every=4,
+        grid_update_cells=8**3, grid_warmup_steps=8,
+    )  # fmt: skip
+    state = training.init_state(config)
+    key = jax.random.key(0)
+    same = training.updated_grid(state.grid, state.params, jnp.asarray(3), key, config)
+    assert bool(jnp.all(same.density == grid_lib.UNVISITED))
+    warm = training.updated_grid(state.grid, state.params, jnp.asarray(4), key, config)
+    assert bool(jnp.all(warm.density >= 0)) and bool(jnp.all(warm.occupied))
+    after = training.updated_grid(warm, state.params, jnp.asarray(8), key, config)
+    expected = grid_lib.occupied_cells(
+        after.density, grid_lib.march_step(config.grid_bounds, config.march_steps),
+        config.grid_threshold, False,
+    )  # fmt: skip
+    np.testing.assert_array_equal(after.occupied.reshape(-1), expected)
+
+
+def test_visit_order_covers_every_cell_once_per_cycle():
+    for num_cells, per_update in [(4096, 512), (1000, 300)]:
+        cycle = -(-num_cells // per_update)
+        visited = np.concatenate(
+            [np.asarray(grid_lib.visit_order(jnp.asarray(u), per_update, num_cells)) for u in range(cycle)]
+        )
+        assert set(visited.tolist()) == set(range(num_cells))
+
+
+def test_ray_box_interval_matches_a_brute_force_march():
+    rays = _rays(64, seed=5)
+    t_enter, t_exit = grid_lib.ray_box_interval(rays.origins, rays.directions, BOX)
+    t = np.linspace(0, 3, 30001)
+    points = np.asarray(rays.origins)[:, None] + t[None, :, None] * np.asarray(rays.directions)[:, None]
+    inside = np.all(np.abs(points) <= 1.0, axis=-1)
+    for i in range(64):
+        hits = t[inside[i]]
+        if hits.size == 0:
+            assert float(t_enter[i]) >= float(t_exit[i]) - 1e-3
+        else:
+            assert abs(hits[0] - float(t_enter[i])) < 2e-4
+            assert abs(hits[-1] - float(t_exit[i])) < 2e-4
+
+
+def test_packing_keeps_whole_rays_in_order():
+    keep = jnp.asarray(
+        [[1, 0, 1, 1], [0, 0, 0, 0], [1, 1, 0, 0], [1, 1, 1, 1], [0, 1, 0, 0]], bool
+    )
+    pack = sampling.pack_samples(keep, 6)
+    # Rays 0 (3), 1 (0), 2 (2) fit in 6; ray 3 (4) does not, and then ray 4 neither.
+    np.testing.assert_array_equal(pack.ray_fits, [True, True, True, False, False])
+    np.testing.assert_array_equal(pack.ray_index, [0, 0, 0, 2, 2, 5])
+    np.testing.assert_array_equal(pack.step_index, [0, 2, 3, 0, 1, 0])
+    np.testing.assert_array_equal(pack.valid, [True] * 5 + [False])
+    per_ray = sampling.first_samples_per_ray(keep, 2)
+    np.testing.assert_array_equal(per_ray.ray_fits, [False, True, True, False, True])
+    np.testing.assert_array_equal(per_ray.step_index.reshape(5, 2), [[0, 2], [0, 0], [0, 1], [0, 1], [1, 0]])
+    np.testing.assert_array_equal(
+        per_ray.valid.reshape(5, 2), [[1, 1], [0, 0], [1, 1], [1, 1], [1, 0]]
+    )
+
+
+def test_segmented_cumsum_restarts_at_every_ray():
+    values = jnp.asarray([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    ids = jnp.asarray([0, 0, 2, 2, 2, 3])
+    np.testing.assert_allclose(rendering.segmented_cumsum(values, ids), [1, 3, 3, 7, 12, 6])
+
+
+@pytest.mark.parametrize(
+    "changes, flag",
+    [
+        ({"sampler": "grid"}, "--sampler"),
+        ({"compaction": "sorted"}, "--compaction"),
+        ({"grid_box": "1,2,3"}, "--grid_box"),
+        ({"grid_box": "1,1,1,0,2,2"}, "--grid_box"),
+        ({"grid_box": "-2"}, "--grid_box"),
+        ({"grid_resolution": 0}, "--grid_resolution"),
+        ({"grid_decay": 1.5}, "--grid_decay"),
+        ({"grid_threshold": 0.0}, "--grid_threshold"),
+        ({"samples_per_ray": 0}, "--samples_per_ray"),
+        ({"march_steps": 0}, "--march_steps"),
+    ],
+)
+def test_bad_occupancy_flags_are_refused(changes, flag):
+    with pytest.raises(ConfigError, match=flag):
+        Config(**changes).validate()
+
+
+def test_grid_box_defaults_and_spelling():
+    assert Config().grid_bounds == ((-1.5,) * 3, (1.5,) * 3)
+    assert Config(dataset="llff").grid_bounds == ((-1.0,) * 3, (1.0,) * 3)
+    assert Config(grid_box="2").grid_bounds == ((-2.0,) * 3, (2.0,) * 3)
+    assert Config(grid_box="-1,-2,-3,1,2,3").grid_bounds == ((-1, -2, -3), (1, 2, 3))

@@ -1,0 +1,229 @@
+"""Runs of the occupancy sampler: training, its grid in checkpoints, kills and resumes,
+one device against two, and evaluation and rendering with the saved grid."""
+
+import dataclasses
+import json
+import os
+import pathlib
+import re
+import signal
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnerf import checkpoints, datasets, model, scene, training
+from jaxnerf import eval as eval_lib
+from jaxnerf import grid as grid_lib
+from jaxnerf import train as train_lib
+from jaxnerf.errors import ConfigError
+
+from .test_faults import _Trainer, _write_flagfile
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+MAX_STEPS = 60
+
+
+@pytest.fixture(scope="module")
+def occupancy_scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("occupancy")
+    return scene.write_builtin_scene(root / "s", image_size=16, num_train=6, num_val=1, num_test=2)
+
+
+@pytest.fixture(scope="module")
+def occupancy_config(tiny_config, occupancy_scene):
+    # One config for every test (they stop early with until_step and share one
+    # compiled step): a grid update every 2 steps, real occupancy from step 8 on.
+    return dataclasses.replace(
+        tiny_config,
+        data_dir=str(occupancy_scene),
+        sampler="occupancy",
+        pixel_centers=True,
+        grid_resolution=16,
+        grid_update_every=2,
+        grid_update_cells=16**3 // 4,
+        grid_warmup_steps=8,
+        march_steps=64,
+        samples_per_ray=12,
+        random_background=True,
+        density_noise=0.5,
+        max_steps=MAX_STEPS,
+        print_every=10,
+        checkpoint_every=10,
+        lr_init=1e-2,
+        lr_final=1e-3,
+    )
+
+
+def _leaves_equal(a, b):
+    leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(leaves_a) == len(leaves_b) and all(
+        np.array_equal(x, y) for x, y in zip(leaves_a, leaves_b, strict=True)
+    )
+
+
+@pytest.fixture(scope="module")
+def reference_run(occupancy_config, tmp_path_factory):
+    """An uninterrupted run to MAX_STEPS, and its train_dir."""
+    train_dir = tmp_path_factory.mktemp("reference")
+    cfg = dataclasses.replace(occupancy_config, train_dir=str(train_dir))
+    return train_lib.train(cfg), train_dir
+
+
+def test_training_learns_and_the_grid_skips_empty_space(reference_run):
+    state, train_dir = reference_run
+    rows = [json.loads(line) for line in (train_dir / "metrics.jsonl").read_text().splitlines()]
+    rows = [row for row in rows if "event" not in row]
+    assert rows[-1]["psnr"] > rows[0]["psnr"] + 3
+    # After the warm-up the grid is thresholded: some cells are empty, rays miss them.
+    assert rows[-1]["grid_occupied"] < 0.9
+    assert rows[-1]["rays_empty"] > 0 and rows[-1]["samples_per_ray"] > 0
+    assert bool(jnp.all(state.grid.density >= 0))  # Every cell visited by now.
+
+
+def test_the_grid_is_in_the_checkpoint_and_its_digest(reference_run, occupancy_config):
+    state, train_dir = reference_run
+    checkpointer = checkpoints.Checkpointer(train_dir)
+    restored = checkpointer.restore(training.init_state(occupancy_config))
+    checkpointer.close()
+    assert _leaves_equal(restored.grid, state.grid)
+    changed = dataclasses.replace(state, grid=grid_lib.init_grid(16))
+    assert checkpoints.state_digest(changed) != checkpoints.state_digest(state)
+
+
+def test_killed_occupancy_run_resumes_bit_for_bit(reference_run, occupancy_config, tmp_path):
+    reference, _ = reference_run
+    run_dir = tmp_path / "run"
+    flagfile = _write_flagfile(
+        tmp_path / "run.flags", dataclasses.replace(occupancy_config, train_dir=str(run_dir))
+    )
+    cache = {
+        "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax_cache"),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    }
+    first = _Trainer(flagfile, tmp_path, **cache)
+    try:
+        first.wait_for_line(f"step 30/{MAX_STEPS}", timeout=150)
+        first.proc.send_signal(signal.SIGKILL)
+        assert first.finish() == -signal.SIGKILL
+    finally:
+        first.proc.kill()
+    last = _Trainer(flagfile, tmp_path, **cache)
+    assert last.finish(timeout=150) == 0, last.output
+    resumed = re.search(r"Resumed from .*/checkpoints/(\d+)", last.output)
+    assert resumed and 20 <= int(resumed.group(1)) < MAX_STEPS, last.output
+    checkpointer = checkpoints.Checkpointer(run_dir)
+    final = checkpointer.restore(training.init_state(occupancy_config))
+    checkpointer.close()
+    assert int(final.step) == MAX_STEPS
+    assert _leaves_equal(final.params, reference.params)
+    assert _leaves_equal(final.opt_state, reference.opt_state)
+    assert _leaves_equal(final.grid, reference.grid)
+
+
+def test_resuming_refuses_another_grouping(occupancy_config, tmp_path):
+    cfg = dataclasses.replace(occupancy_config, train_dir=str(tmp_path))
+    train_lib.train(cfg, until_step=1)
+    changed = dataclasses.replace(cfg, group_rays=16, allow_config_change=True)
+    with pytest.raises(ConfigError, match="group_rays"):
+        train_lib.train(changed, until_step=2)
+
+
+def test_eval_and_render_use_the_saved_grid(reference_run, occupancy_config):
+    from jaxnerf import render
+
+    state, train_dir = reference_run
+    config, restored = eval_lib.restore_run(str(train_dir))
+    result = eval_lib.evaluate(
+        config, restored.params, int(restored.step), "test", grid=restored.grid,
+        out_root=train_dir / "with_grid",
+    )  # fmt: skip
+    test = datasets.load_split(config, "test")
+    rays = datasets.camera_rays(
+        test.height, test.width, test.focal, test.camera_to_worlds[0], config
+    )
+    direct = model.render_image(state.params, rays, config, grid=state.grid)
+    np.testing.assert_allclose(
+        result["images"][0]["psnr"],
+        float(-10 * np.log10(np.mean((np.clip(direct["rgb"], 0, 1) - test.images[0]) ** 2))),
+        rtol=1e-3,
+    )
+    # An empty grid renders the background only: the saved grid is what shaped the image.
+    empty = dataclasses.replace(state.grid, occupied=jnp.zeros_like(state.grid.occupied))
+    blank = model.render_image(state.params, rays, config, grid=empty)
+    assert float(blank["acc"].max()) == 0.0 and float(direct["acc"].max()) > 0.5
+    assert int(blank["samples"].max()) == 0 and int(direct["samples"].max()) > 0
+    # The grid of the run, not a fresh one: a fresh grid has every cell occupied.
+    fresh = model.render_image(state.params, rays, config, grid=grid_lib.init_grid(16))
+    assert fresh["samples"].sum() > direct["samples"].sum()
+    with pytest.raises(ValueError, match="grid"):
+        model.render_image(state.params, rays, config)
+
+    out = render.render_path(
+        config, restored.params, int(restored.step), num_frames=2, grid=restored.grid,
+        out_root=train_dir / "frames",
+    )  # fmt: skip
+    assert (out / "rgb.gif").is_file() and (out / "acc_001.png").is_file()
+
+
+_TWO_DEVICES_SCRIPT = """
+import json, sys
+import jax, numpy as np
+from jaxnerf import datasets, model, parallel, training
+from jaxnerf.config import Config
+
+data_cfg = Config(**json.loads(sys.argv[1]))
+cfg, steps = data_cfg.for_compile(), int(sys.argv[3])
+assert len(jax.devices()) == 2, jax.devices()
+mesh = parallel.device_mesh()
+store_rays, store_pixels, layout, _ = parallel.load_train_rays(data_cfg, mesh)
+state = parallel.replicate(training.init_state(cfg), mesh)
+for _ in range(steps):
+    state, stats = training.train_step(state, store_rays, store_pixels, cfg, layout)
+flat = lambda tree: np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(tree)])
+test = datasets.load_split(data_cfg, "test")
+rays = datasets.camera_rays(test.height, test.width, test.focal, test.camera_to_worlds[0], cfg)
+image = model.render_image(state.params, rays, cfg, 64, mesh, state.grid)
+np.savez(sys.argv[2], params=flat(state.params), grid=np.asarray(state.grid.density),
+         occupied=np.asarray(state.grid.occupied), loss=float(stats["loss"]),
+         rgb=image["rgb"], samples=image["samples"])
+"""
+
+
+def test_two_devices_train_and_render_like_one(occupancy_config, tmp_path):
+    steps = 12  # Past the warm-up: the grid is thresholded twice.
+    cfg = occupancy_config.for_compile()
+    split = datasets.load_split(occupancy_config, "train")
+    rays, pixels = training.device_rays(*datasets.split_rays(split, cfg))
+    state = training.init_state(cfg)
+    for _ in range(steps):
+        state, stats = training.train_step(state, rays, pixels, cfg)
+
+    env = {k: v for k, v in os.environ.items() if "proxy" not in k.lower() and k != "XLA_FLAGS"}
+    env.update(
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=str(REPO_ROOT),
+        XLA_FLAGS="--xla_force_host_platform_device_count=2",
+    )
+    values = json.dumps(dataclasses.asdict(occupancy_config))
+    result = subprocess.run(
+        [sys.executable, "-c", _TWO_DEVICES_SCRIPT, values, str(tmp_path / "out.npz"), str(steps)],
+        env=env, capture_output=True, text=True, timeout=240, cwd=REPO_ROOT,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    out = np.load(tmp_path / "out.npz")
+    flat = np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(state.params)])
+    np.testing.assert_allclose(out["params"], flat, rtol=1e-4, atol=2e-6)
+    np.testing.assert_allclose(float(out["loss"]), float(stats["loss"]), rtol=1e-4)
+    np.testing.assert_allclose(out["grid"], state.grid.density, rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(out["occupied"], state.grid.occupied)
+    test = datasets.load_split(occupancy_config, "test")
+    test_rays = datasets.camera_rays(
+        test.height, test.width, test.focal, test.camera_to_worlds[0], cfg
+    )
+    image = model.render_image(state.params, test_rays, cfg, 64, None, state.grid)
+    np.testing.assert_allclose(out["rgb"], image["rgb"], atol=1e-5)
+    np.testing.assert_array_equal(out["samples"], image["samples"])
