@@ -68,6 +68,12 @@ flags.DEFINE_string("out", "benchmark.json", "Where to write the figures.")
 flags.DEFINE_list(
     "runs", [], "Train dirs of trained runs: compare their samplers (train step, render)."
 )
+flags.DEFINE_list(
+    "compactions",
+    [],
+    "With --runs: time the train step of occupancy runs with each of these --compaction "
+    "values (packed, per_ray) instead of the run's own.",
+)
 flags.DEFINE_string("_memory_child", "", "Internal: run one memory probe 'preset:batch'.")
 
 
@@ -368,10 +374,19 @@ def time_run_train_step(
     return result, state
 
 
-def compare_run(train_dir: str, steps: int, render_repeats: int) -> dict:
-    """Restores a trained run, renders its first test view, then times its train step."""
+def compare_run(
+    train_dir: str, steps: int, render_repeats: int, compaction: str | None = None
+) -> dict:
+    """Restores a trained run, renders its first test view, then times its train step.
+
+    compaction: for an occupancy run, train with this --compaction instead of the run's.
+    """
     config, state = eval_lib.restore_run(train_dir)
-    entry = {"train_dir": train_dir, "sampler": config.sampler, "step": int(state.step)}
+    sampler = config.sampler
+    if compaction and sampler == "occupancy":
+        config = dataclasses.replace(config, compaction=compaction)
+        sampler = f"occupancy ({compaction})"
+    entry = {"train_dir": train_dir, "sampler": sampler, "step": int(state.step)}
     entry["render"] = time_run_render(config, state, render_repeats)
     entry["train"], _ = time_run_train_step(config, state, steps)
     return entry
@@ -425,8 +440,11 @@ def compare_samplers(train_dirs: list[str], steps: int, render_repeats: int) -> 
     """compare_run for each run; prints a line per run, then the table."""
     entries = []
     for train_dir in train_dirs:
-        entries.append(compare_run(train_dir, steps, render_repeats))
-        print(sampler_line(entries[-1]), flush=True)
+        config = config_lib.Config.load(pathlib.Path(train_dir) / "config.json")
+        compactions = flags.FLAGS.compactions if config.sampler == "occupancy" else []
+        for compaction in compactions or [None]:
+            entries.append(compare_run(train_dir, steps, render_repeats, compaction))
+            print(sampler_line(entries[-1]), flush=True)
     table = sampler_table(entries)
     print("\n" + table + "\n", flush=True)
     return {"runs": entries, "table": table}

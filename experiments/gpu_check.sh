@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# The GPU check (one call of the device tool, under 12 minutes in all):
+# The GPU check (one call of the device tool, under 14 minutes in all):
 #   1. the benchmark on the paper preset at batch 4096;
-#   2. the paper preset trained on lego for 7 minutes of wall time;
-#   3. evaluation of 8 test views.
+#   2. the paper preset trained on lego for 4 minutes of wall time, 8 test views;
+#   3. the paper network with the occupancy sampler (blender_paper_occupancy) trained
+#      on lego for 5 minutes, evaluated on 8 test views, and the two runs compared by
+#      the benchmark (evaluations per ray, rays/s, render time).
 # The GPU machine already holds a CUDA build of jax, flax, optax, orbax and imageio,
 # so the project is installed there without its dependencies.
 #
@@ -31,10 +33,21 @@ print("lego image size:", iio.imread(f"{sys.argv[1]}/train/r_0.png").shape)
 PY
 # Train for at most 7 minutes (the benchmark also times the plain and bf16 steps);
 # SIGTERM makes train.py checkpoint and exit.
-timeout --signal=TERM 420 python3 -m jaxnerf.train --flagfile=experiments/blender_paper.flags \
+timeout --signal=TERM 240 python3 -m jaxnerf.train --flagfile=experiments/blender_paper.flags \
     --data_dir="$LEGO" --train_dir="$OUT/lego_paper" --print_every=250 \
     --checkpoint_every=2000 2>&1 | grep -v '^[IW][0-9]' | tee "$OUT/train.log" || true
 python3 -m jaxnerf.eval --train_dir="$OUT/lego_paper" --max_images=8 \
     2>&1 | grep -v '^[IW][0-9]' | tee "$OUT/eval.log"
 cp "$OUT"/lego_paper/eval_test_*/metrics.json "$OUT/eval_metrics.json"
 cp "$OUT"/lego_paper/eval_test_*/rgb_000.png "$OUT/rgb_000.png"
+
+# The occupancy sampler at paper network size; its PSNR against minutes is in train.log
+# (one progress line per 250 steps) and in eval_occupancy.log after 5 minutes.
+timeout --signal=TERM 300 python3 -m jaxnerf.train \
+    --flagfile=experiments/blender_paper_occupancy.flags --data_dir="$LEGO" \
+    --train_dir="$OUT/lego_paper_occupancy" --print_every=250 --checkpoint_every=2000 \
+    2>&1 | grep -v '^[IW][0-9]' | tee "$OUT/train_occupancy.log" || true
+python3 -m jaxnerf.eval --train_dir="$OUT/lego_paper_occupancy" --max_images=8 \
+    2>&1 | grep -v '^[IW][0-9]' | tee "$OUT/eval_occupancy.log"
+timeout 120 python3 -m experiments.benchmark --runs="$OUT/lego_paper,$OUT/lego_paper_occupancy" \
+    --steps=3 --out="$OUT/samplers.json" 2>&1 | grep -v '^[IW][0-9]' | tee "$OUT/samplers.log" || true

@@ -21,6 +21,7 @@ from absl import app
 
 from jaxnerf import config as config_lib
 from jaxnerf import datasets
+from jaxnerf import grid as grid_lib
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
 
@@ -140,6 +141,16 @@ def summarize(config: Config, splits: dict[str, datasets.SceneSplit]) -> str:
                 f"the origin lies outside [--near, --far] = [{config.near:g}, {config.far:g}] "
                 f"for {outside} of {len(all_poses)} cameras; check --near and --far."
             )
+    if config.sampler == "occupancy":
+        lo, hi = config.grid_bounds
+        frame = "NDC" if config.use_ndc else "world"
+        corners = [f"[{', '.join(f'{v:g}' for v in corner)}]" for corner in (lo, hi)]
+        lines.append(
+            f"occupancy grid: {config.grid_resolution}^3 cells over {corners[0]} to "
+            f"{corners[1]} ({frame} coordinates, --grid_box)."
+        )
+        if not config.use_ndc:
+            warnings.extend(grid_lib.box_warnings(config.grid_bounds, all_poses))
     lines.extend(f"warning: {w}" for w in warnings)
     return "\n".join(lines)
 

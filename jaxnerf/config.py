@@ -119,6 +119,13 @@ class Config:
         "batch_size * this is the step's fixed sample budget, and rays whose samples do not "
         "fit drop out of that step's loss (a dynamic batch with static shapes).",
     )
+    cull_samples_per_ray: int = _field(
+        0,
+        "Occupancy sampler, training: first run the density network (no gradient) on up to "
+        "this many kept steps per ray of the batch on average, and drop the steps behind "
+        "which less than 1e-4 of the light gets through before the training pass "
+        "(0: no such pass). Rays whose steps do not fit this budget sit the step out.",
+    )
     compaction: str = _field(
         "packed",
         "Occupancy sampler, training: 'packed' (the kept samples of the batch packed into "
@@ -236,6 +243,7 @@ class Config:
             "blank_restarts",
             "grid_update_cells",
             "grid_warmup_steps",
+            "cull_samples_per_ray",
         ]
         for name in non_negative:
             if getattr(self, name) < 0:

@@ -4,7 +4,8 @@
 
 Restores the newest checkpoint and the run's saved config, renders every image of
 the split, and writes train_dir/eval_<split>_<step>/ with rgb_*, depth_* and acc_*
-PNGs and metrics.json (mean psnr and ssim at the top, then one row per image).
+PNGs and metrics.json (mean psnr and ssim at the top, then one row per image; with
+the occupancy sampler also the network evaluations per ray, samples_per_ray).
 """
 
 from __future__ import annotations
@@ -74,6 +75,8 @@ def evaluate(
             "psnr": metrics.psnr(rendered["rgb"], truth),
             "ssim": metrics.ssim(rendered["rgb"], truth),
         }
+        if "samples" in rendered:  # The occupancy sampler's network evaluations per ray.
+            row["samples_per_ray"] = float(np.mean(rendered["samples"]))
         rows.append(row)
         if writes:
             iio.imwrite(out_dir / f"rgb_{i:03d}.png", to_uint8(rendered["rgb"]))
@@ -95,6 +98,8 @@ def evaluate(
         "seconds_per_image": (time.perf_counter() - start) / count,
         "images": rows,
     }
+    if rows and "samples_per_ray" in rows[0]:
+        result["samples_per_ray"] = float(np.mean([r["samples_per_ray"] for r in rows]))
     if writes:
         tmp = out_dir / "metrics.json.tmp"
         tmp.write_text(json.dumps(result, indent=2) + "\n")

@@ -119,10 +119,8 @@ def cell_points(
 ) -> jnp.ndarray:
     """Points inside cells: [M] flat cell indices, [M, 3] offsets in [0, 1) -> [M, 3]."""
     lo, hi = jnp.asarray(box[0], jnp.float32), jnp.asarray(box[1], jnp.float32)
-    ijk = jnp.stack(
-        [cells // (resolution * resolution), (cells // resolution) % resolution, cells % resolution],
-        axis=-1,
-    ).astype(jnp.float32)
+    i, j, k = cells // resolution**2, (cells // resolution) % resolution, cells % resolution
+    ijk = jnp.stack([i, j, k], axis=-1).astype(jnp.float32)
     return lo + (ijk + jitter) / resolution * (hi - lo)
 
 
@@ -173,3 +171,37 @@ def ray_box_interval(
     t_enter = jnp.max(jnp.minimum(t_lo, t_hi), axis=-1)
     t_exit = jnp.min(jnp.maximum(t_lo, t_hi), axis=-1)
     return t_enter, t_exit
+
+
+def box_warnings(box: Box, camera_to_worlds) -> list[str]:
+    """What looks wrong about a grid box for a set of (non-NDC) cameras.
+
+    A camera inside the box sees the grid around it (the box should hold the scene,
+    not the cameras); a box that no camera's look direction crosses is probably
+    elsewhere than the scene.
+    camera_to_worlds: [N, 4, 4] or [N, 3, 4] poses (OpenGL convention: look = -z).
+    Returns: warning sentences (empty when the box looks right).
+    """
+    import numpy as np
+
+    poses = np.asarray(camera_to_worlds, np.float64)
+    centres, looks = poses[:, :3, 3], -poses[:, :3, 2]
+    lo, hi = np.asarray(box[0]), np.asarray(box[1])
+    warnings = []
+    inside = np.all((centres > lo) & (centres < hi), axis=-1)
+    box_text = f"[{', '.join(f'{v:g}' for v in box[0])}] to [{', '.join(f'{v:g}' for v in box[1])}]"
+    if inside.any():
+        warnings.append(
+            f"{int(inside.sum())} of {len(poses)} cameras are inside the occupancy grid's box "
+            f"{box_text} (--grid_box): it should hold the scene, not the cameras."
+        )
+    t_enter, t_exit = ray_box_interval(
+        jnp.asarray(centres, jnp.float32), jnp.asarray(looks, jnp.float32), box
+    )
+    hits = np.asarray(t_exit) > np.maximum(np.asarray(t_enter), 0.0)
+    if not hits.any():
+        warnings.append(
+            f"no camera looks at the occupancy grid's box {box_text} (--grid_box): the scene "
+            "is probably elsewhere; --grid_box takes 'x0,y0,z0,x1,y1,z1'."
+        )
+    return warnings

@@ -35,6 +35,8 @@ from jaxnerf.rays import Rays
 # (ray_index [S] int32, t [S] float32) -> (rgb [S, 3] in [0, 1], raw density [S]);
 # ray_index may hold num_rays for unused slots (the field clips it).
 Field = Callable[[jnp.ndarray, jnp.ndarray], tuple[jnp.ndarray, jnp.ndarray]]
+# The same for the raw density alone (the network's trunk, no colour branch).
+DensityField = Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray]
 
 # A ray stops being evaluated once this little light gets through (rendering only).
 EARLY_STOP_TRANSMITTANCE = 1e-4
@@ -124,6 +126,31 @@ def _finish(
     return MarchedRender(rgb, depth, disparity, acc, fits, num_samples, num_kept)
 
 
+def cull_hidden_steps(
+    density_field: DensityField, marched: Marched, budget: int
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Drops the kept steps that lie behind nearly opaque matter.
+
+    The density network (without gradient) is evaluated at the kept steps packed into
+    `budget` slots; a step is dropped when the transmittance in front of it is below
+    EARLY_STOP_TRANSMITTANCE, so it could add at most that much to its ray's colour.
+
+    Returns: keep [batch, num_steps] bool (the surviving steps; none for rays that
+      did not fit), and fits [batch] bool (the rays that fit the budget).
+    """
+    batch, num_steps = marched.keep.shape
+    pack = sampling.pack_samples(marched.keep, budget)
+    t = _packed_t(marched.t_vals, pack.ray_index, pack.step_index)
+    density = rendering.density_from_raw(jax.lax.stop_gradient(density_field(pack.ray_index, t)))
+    optical = jnp.where(pack.valid, density * marched.step_length, 0.0)
+    before = rendering.segmented_cumsum(optical, pack.ray_index) - optical
+    alive = pack.valid & (before < _STOP_OPTICAL_DEPTH)
+    # Slots of unused or hidden steps point past the end and are dropped.
+    flat = jnp.where(alive, pack.ray_index * num_steps + pack.step_index, batch * num_steps)
+    keep = jnp.zeros((batch * num_steps,), bool).at[flat].set(True, mode="drop")
+    return keep.reshape(batch, num_steps), pack.ray_fits
+
+
 def train_pass(
     field: Field,
     rays: Rays,
@@ -132,6 +159,7 @@ def train_pass(
     jitter: jnp.ndarray | None,
     density_noise: jnp.ndarray | None = None,
     background: jnp.ndarray | None = None,
+    density_field: DensityField | None = None,
 ) -> MarchedRender:
     """The training forward pass of the occupancy sampler over rays [batch].
 
@@ -139,9 +167,20 @@ def train_pass(
     'packed', one budget for the batch; 'per_ray', samples_per_ray slots per ray).
     density_noise: [batch * samples_per_ray] noise on the raw density per slot, or None.
     background: [batch, 3] colour behind each ray, or None (config.white_background).
+    density_field: the network's density alone, for the culling pass of
+      config.cull_samples_per_ray.
     """
     batch = rays.origins.shape[0]
     marched = march(rays, occupied, config, jitter)
+    kept = marched.keep  # In occupied cells, before any culling.
+    culled_fits = jnp.ones((batch,), bool)
+    if config.cull_samples_per_ray > 0:
+        if density_field is None:
+            raise ValueError("cull_samples_per_ray > 0 needs the density_field.")
+        keep, culled_fits = cull_hidden_steps(
+            density_field, marched, batch * config.cull_samples_per_ray
+        )
+        marched = marched._replace(keep=keep)
     if config.compaction == "packed":
         pack = sampling.pack_samples(marched.keep, batch * config.samples_per_ray)
     else:
@@ -159,9 +198,9 @@ def train_pass(
         composite.rgb,
         composite.acc,
         composite.depth_sum,
-        pack.ray_fits,
+        pack.ray_fits & culled_fits,
         num_samples,
-        marched.keep,
+        kept,
         config,
         background,
     )

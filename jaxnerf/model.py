@@ -333,6 +333,23 @@ def packed_field(params: Params, rays: Rays, config: Config) -> marching.Field:
     return field
 
 
+def packed_density(params: Params, rays: Rays, config: Config) -> marching.DensityField:
+    """packed_field's raw density alone (the trunk of the network, no colour branch)."""
+    mlp = make_mlp(config)
+    batch = rays.origins.shape[0]
+
+    def density(ray_index: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:
+        rows = jnp.minimum(ray_index, batch - 1)
+        points = rays.origins[rows] + t[:, None] * rays.directions[rows]
+        points_enc = encoding.positional_encoding(
+            points, config.num_freqs_xyz, config.include_input
+        )
+        raw = mlp.apply({"params": params}, points_enc[:, None, :], None, density_only=True)
+        return raw[:, 0]
+
+    return density
+
+
 # Points per call of the density network in grid updates (bounds their memory).
 _DENSITY_QUERY_CHUNK = 16384
 

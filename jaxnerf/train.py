@@ -37,6 +37,7 @@ import jax.numpy as jnp
 from absl import app, flags, logging
 
 from jaxnerf import checkpoints, parallel, scene, training
+from jaxnerf import grid as grid_lib
 from jaxnerf import config as config_lib
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, TrainingError, run_main
@@ -345,6 +346,9 @@ def _train(config: Config, until_step: int | None, stop: _StopRequest) -> traini
         f"{split.height} ({layout.num_rays} rays) from {config.data_dir} on "
         f"{parallel.describe(mesh)}, {config.batch_size // mesh.size} rays per device and step"
     )
+    if config.sampler == "occupancy" and not config.use_ndc:
+        for warning in grid_lib.box_warnings(config.grid_bounds, split.camera_to_worlds):
+            print(f"Warning: {warning}")
     central_rays = None
     if config.precrop_steps > 0:
         # Global ray indices (all images, image-major), whatever this process holds.

@@ -185,7 +185,10 @@ def _occupancy_group_loss(
         slots = rays.origins.shape[0] * config.samples_per_ray
         noise = config.density_noise * jax.random.normal(key, (slots,))
     field = model.packed_field(params["field"], rays, config)
-    result = marching.train_pass(field, rays, occupied, config, jitter, noise, background)
+    density = model.packed_density(params["field"], rays, config)
+    result = marching.train_pass(
+        field, rays, occupied, config, jitter, noise, background, density_field=density
+    )
     fits = result.fits
     squared_error = jnp.sum(jnp.where(fits[:, None], (result.rgb - pixels) ** 2, 0.0))
     sums = (

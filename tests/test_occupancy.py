@@ -99,14 +99,14 @@ def test_all_occupied_march_equals_dense_quadrature_forward_and_gradients():
     def packed(theta, compaction):
         cfg = dataclasses.replace(config, compaction=compaction)
         result = marching.train_pass(_analytic_field(theta, rays), rays, occupied, cfg, jitter)
-        assert bool(jnp.all(result.fits))
-        return result.rgb, result.acc
+        return result.rgb, result.acc, result.fits
 
     theta = _theta()
     dense_rgb, dense_acc = dense(theta)
     assert float(dense_acc.max()) > 0.5  # Some rays gather real opacity.
     for compaction in ("packed", "per_ray"):
-        rgb, acc = packed(theta, compaction)
+        rgb, acc, fits = jax.jit(packed, static_argnums=1)(theta, compaction)
+        assert bool(jnp.all(fits))
         np.testing.assert_allclose(rgb, dense_rgb, atol=2e-5)
         np.testing.assert_allclose(acc, dense_acc, atol=2e-5)
 
@@ -115,11 +115,13 @@ def test_all_occupied_march_equals_dense_quadrature_forward_and_gradients():
             return jnp.sum(rgb**2) + jnp.sum(acc)
 
         def loss_packed(theta, compaction=compaction):
-            rgb, acc = packed(theta, compaction)
+            rgb, acc, _ = packed(theta, compaction)
             return jnp.sum(rgb**2) + jnp.sum(acc)
 
-        grads_dense = jax.grad(loss_dense)(theta)
-        grads_packed = jax.grad(loss_packed)(theta)
+        if compaction == "per_ray":  # The same compositor: its gradients are checked once.
+            continue
+        grads_dense = jax.jit(jax.grad(loss_dense))(theta)
+        grads_packed = jax.jit(jax.grad(loss_packed))(theta)
         for key in theta:
             np.testing.assert_allclose(grads_packed[key], grads_dense[key], rtol=1e-4, atol=1e-4)
 
@@ -129,9 +131,11 @@ def test_render_rounds_equal_one_pass_up_to_early_termination():
     rays = _rays(40, seed=2)
     occupied = jnp.ones((4**3,), bool)
     field = _analytic_field(_theta(), rays, density_scale=10.0)
-    whole = marching.train_pass(field, rays, occupied, config, None)
+    whole = jax.jit(lambda: marching.train_pass(field, rays, occupied, config, None))()
     # Small windows and budgets force many rounds, rays waiting for room.
-    rounds = marching.render_rounds(field, rays, occupied, config, window=3, round_samples=16)
+    rounds = jax.jit(
+        lambda: marching.render_rounds(field, rays, occupied, config, window=3, round_samples=16)
+    )()
     stop = marching.EARLY_STOP_TRANSMITTANCE
     np.testing.assert_allclose(rounds.acc, whole.acc, atol=2 * stop)
     np.testing.assert_allclose(rounds.rgb, whole.rgb, atol=2 * stop)
@@ -154,24 +158,23 @@ def test_one_occupied_cell_holds_every_sample_and_a_slab_gives_the_closed_form()
     rays = Rays(origins, directions, unit_vectors(directions))
     sigma = 3.0
 
-    seen = []
-
     def slab(ray_index, t):
-        rows = jnp.minimum(ray_index, 3)
-        points = rays.origins[rows] + t[:, None] * rays.directions[rows]
-        seen.append((points, ray_index))
         return jnp.full((t.shape[0], 3), 0.5), jnp.full(t.shape, sigma)
 
     jitter = jax.random.uniform(jax.random.key(0), (4,))
-    result = marching.train_pass(slab, rays, occupied, config, jitter)
-    points, ray_index = seen[-1]
-    pack = sampling.pack_samples(marching.march(rays, occupied, config, jitter).keep, 4 * 64)
+    result = jax.jit(lambda: marching.train_pass(slab, rays, occupied, config, jitter))()
+    # The samples train_pass evaluated: the same march and pack, outside it.
+    marched = marching.march(rays, occupied, config, jitter)
+    pack = sampling.pack_samples(marched.keep, 4 * 64)
     used = np.asarray(pack.valid)
-    inside = np.asarray(points)[used]
+    rows = np.minimum(np.asarray(pack.ray_index), 3)[used]
+    t = np.asarray(marched.t_vals)[rows, np.asarray(pack.step_index)[used]]
+    inside = np.asarray(origins)[rows] + t[:, None] * np.asarray(directions)[rows]
     assert len(inside) > 0
     assert np.all((inside[:, 0] >= -0.5) & (inside[:, 0] <= 0.0))
     assert np.all((inside[:, 1] >= 0.0) & (inside[:, 1] <= 0.5))
     assert np.all((inside[:, 2] >= -0.5) & (inside[:, 2] <= 0.0))
+    np.testing.assert_array_equal(result.num_samples, np.bincount(rows, minlength=4))
     step = grid_lib.march_step(BOX, config.march_steps)
     counts = np.asarray(result.num_samples)
     # Closed form over the steps taken, and over the cell's true chord of 0.5.
@@ -198,12 +201,14 @@ def test_grid_update_marks_the_cells_of_a_known_density_field():
         )
     assert bool(jnp.all(grid >= 0))  # Every cell visited.
     step = grid_lib.march_step(BOX, 256)
-    occupied = np.asarray(grid_lib.occupied_cells(grid, step, 0.01, False)).reshape((resolution,) * 3)
+    occupied = grid_lib.occupied_cells(grid, step, 0.01, False)
+    occupied = np.asarray(occupied).reshape((resolution,) * 3)
     # Cell corners' distances from the centre decide which cells must be in or out.
     edges = np.linspace(-1, 1, resolution + 1)
     centre = (edges[:-1] + edges[1:]) / 2
     half_diagonal = math.sqrt(3) * (edges[1] - edges[0]) / 2
-    distance = np.linalg.norm(np.stack(np.meshgrid(centre, centre, centre, indexing="ij"), -1), axis=-1)
+    centres = np.stack(np.meshgrid(centre, centre, centre, indexing="ij"), -1)
+    distance = np.linalg.norm(centres, axis=-1)
     assert np.all(occupied[distance + half_diagonal < radius])
     assert not np.any(occupied[distance - half_diagonal > radius])
     assert occupied.mean() < 0.2
@@ -219,9 +224,7 @@ def test_grid_update_marks_the_cells_of_a_known_density_field():
     for update in range(4):
         decayed = grid_lib.update_grid(decayed, moved, key, update, cells_per_update, BOX, 0.9)
     old_only = (distance + half_diagonal < radius) & (
-        np.linalg.norm(
-            np.stack(np.meshgrid(centre, centre, centre, indexing="ij"), -1) - 0.6, axis=-1
-        ) - half_diagonal > 0.3
+        np.linalg.norm(centres - 0.6, axis=-1) - half_diagonal > 0.3
     )
     np.testing.assert_allclose(np.asarray(decayed)[old_only], 0.9 * np.asarray(grid)[old_only])
     for update in range(4, 4 * 60):
@@ -262,7 +265,7 @@ def test_visit_order_covers_every_cell_once_per_cycle():
     for num_cells, per_update in [(4096, 512), (1000, 300)]:
         cycle = -(-num_cells // per_update)
         visited = np.concatenate(
-            [np.asarray(grid_lib.visit_order(jnp.asarray(u), per_update, num_cells)) for u in range(cycle)]
+            [grid_lib.visit_order(jnp.asarray(u), per_update, num_cells) for u in range(cycle)]
         )
         assert set(visited.tolist()) == set(range(num_cells))
 
@@ -270,8 +273,9 @@ def test_visit_order_covers_every_cell_once_per_cycle():
 def test_ray_box_interval_matches_a_brute_force_march():
     rays = _rays(64, seed=5)
     t_enter, t_exit = grid_lib.ray_box_interval(rays.origins, rays.directions, BOX)
-    t = np.linspace(0, 3, 30001)
-    points = np.asarray(rays.origins)[:, None] + t[None, :, None] * np.asarray(rays.directions)[:, None]
+    t = np.linspace(0, 12, 120001)
+    origins, directions = np.asarray(rays.origins), np.asarray(rays.directions)
+    points = origins[:, None] + t[None, :, None] * directions[:, None]
     inside = np.all(np.abs(points) <= 1.0, axis=-1)
     for i in range(64):
         hits = t[inside[i]]
@@ -294,7 +298,9 @@ def test_packing_keeps_whole_rays_in_order():
     np.testing.assert_array_equal(pack.valid, [True] * 5 + [False])
     per_ray = sampling.first_samples_per_ray(keep, 2)
     np.testing.assert_array_equal(per_ray.ray_fits, [False, True, True, False, True])
-    np.testing.assert_array_equal(per_ray.step_index.reshape(5, 2), [[0, 2], [0, 0], [0, 1], [0, 1], [1, 0]])
+    np.testing.assert_array_equal(
+        per_ray.step_index.reshape(5, 2), [[0, 2], [0, 0], [0, 1], [0, 1], [1, 0]]
+    )
     np.testing.assert_array_equal(
         per_ray.valid.reshape(5, 2), [[1, 1], [0, 0], [1, 1], [1, 1], [1, 0]]
     )
@@ -331,3 +337,43 @@ def test_grid_box_defaults_and_spelling():
     assert Config(dataset="llff").grid_bounds == ((-1.0,) * 3, (1.0,) * 3)
     assert Config(grid_box="2").grid_bounds == ((-2.0,) * 3, (2.0,) * 3)
     assert Config(grid_box="-1,-2,-3,1,2,3").grid_bounds == ((-1, -2, -3), (1, 2, 3))
+
+
+def test_culling_drops_only_steps_behind_opaque_matter():
+    config = _config(cull_samples_per_ray=64)
+    rays = _rays(40, seed=2)
+    occupied = jnp.ones((4**3,), bool)
+    theta = _theta()
+    field = _analytic_field(theta, rays, density_scale=10.0)
+
+    def density(ray_index, t):
+        return field(ray_index, t)[1]
+
+    def run(cfg):
+        return marching.train_pass(field, rays, occupied, cfg, None, density_field=density)
+
+    whole = jax.jit(lambda: run(dataclasses.replace(config, cull_samples_per_ray=0)))()
+    culled = jax.jit(lambda: run(config))()
+    assert bool(jnp.all(culled.fits))
+    stop = marching.EARLY_STOP_TRANSMITTANCE
+    np.testing.assert_allclose(culled.rgb, whole.rgb, atol=2 * stop)
+    np.testing.assert_allclose(culled.acc, whole.acc, atol=2 * stop)
+    opaque = np.asarray(whole.acc) > 1 - stop
+    assert opaque.any()
+    assert np.all(np.asarray(culled.num_samples)[opaque] < np.asarray(whole.num_samples)[opaque])
+    np.testing.assert_array_equal(
+        np.asarray(culled.num_samples)[~opaque], np.asarray(whole.num_samples)[~opaque]
+    )
+    # A culling budget too small for a ray leaves it out of the loss.
+    small = jax.jit(lambda: run(dataclasses.replace(config, cull_samples_per_ray=2)))()
+    assert not bool(jnp.all(small.fits))
+
+
+def test_a_sweep_can_sweep_the_sampler():
+    from experiments import sweep
+
+    (axis,) = sweep.parse_grid(["sampler=hierarchical,occupancy"])
+    assert [p.overrides for p in axis.points] == [
+        (("sampler", "hierarchical"),),
+        (("sampler", "occupancy"),),
+    ]
