@@ -74,6 +74,12 @@ flags.DEFINE_list(
     "With --runs: time the train step of occupancy runs with each of these --compaction "
     "values (packed, per_ray) instead of the run's own.",
 )
+flags.DEFINE_bool(
+    "paper_network",
+    True,
+    "With --runs: also render the first occupancy run's test view with its grid and the "
+    "paper's network (an upper bound of that network's render time on the grid).",
+)
 flags.DEFINE_string("_memory_child", "", "Internal: run one memory probe 'preset:batch'.")
 
 
@@ -436,6 +442,27 @@ def sampler_table(entries: list[dict]) -> str:
     return "\n".join(rows)
 
 
+def time_paper_network_render(train_dir: str, repeats: int) -> dict:
+    """The first test view of an occupancy run rendered with its grid but with the
+    paper's network (8x256, freshly initialised, so nearly transparent: rays seldom
+    stop early). Every kept step is then evaluated, an upper bound on the work of a
+    trained paper-size network on the same grid."""
+    config, state = eval_lib.restore_run(train_dir)
+    paper = config_lib.read_flagfile(EXPERIMENTS / "blender_paper.flags")
+    names = ("net_depth", "net_width", "skip_layer", "net_width_viewdirs", "num_freqs_xyz")
+    network = {name: paper[name] for name in (*names, "num_freqs_dir")}
+    config = dataclasses.replace(config, mixed_precision=False, **network)
+    params = training.init_state(config).params
+    result = time_run_render(config, dataclasses.replace(state, params=params), repeats)
+    print(
+        f"[samplers {train_dir}] its grid with the paper network: "
+        f"{result['seconds_per_image']:.2f} s/image ({result['width']}x{result['height']}), "
+        f"{result['evals_per_ray']:.1f} evals/ray",
+        flush=True,
+    )
+    return result
+
+
 def compare_samplers(train_dirs: list[str], steps: int, render_repeats: int) -> dict:
     """compare_run for each run; prints a line per run, then the table."""
     entries = []
@@ -447,7 +474,13 @@ def compare_samplers(train_dirs: list[str], steps: int, render_repeats: int) -> 
             print(sampler_line(entries[-1]), flush=True)
     table = sampler_table(entries)
     print("\n" + table + "\n", flush=True)
-    return {"runs": entries, "table": table}
+    report = {"runs": entries, "table": table}
+    occupancy_runs = [e["train_dir"] for e in entries if e["sampler"].startswith("occupancy")]
+    if flags.FLAGS.paper_network and occupancy_runs:
+        report["paper_network_render"] = time_paper_network_render(
+            occupancy_runs[0], render_repeats
+        )
+    return report
 
 
 def _peak_samples(dtype, count: int) -> list[float]:

@@ -57,6 +57,16 @@ def state_digest(state: Any) -> str:
     return digest.hexdigest()
 
 
+def _on_disk(state: TrainState) -> dict[str, Any]:
+    """The tree a checkpoint holds: the state's fields, the grid only when there is one
+    (so the hierarchical sampler's checkpoints keep the layout they had before the
+    occupancy grid, and older ones still restore)."""
+    tree = {"step": state.step, "params": state.params, "opt_state": state.opt_state}
+    if state.grid is not None:
+        tree["grid"] = state.grid
+    return tree
+
+
 def _slow_commit_class() -> type | None:
     """The test hook's temporary-path class, or None when the hook is off."""
     value = os.environ.get(_SLOW_HOOK_ENV)
@@ -141,7 +151,9 @@ class Checkpointer:
             return
         metadata = {_METADATA_KEY: {"digest": state_digest(state), **(info or {})}}
         try:
-            self._manager.save(step, args=ocp.args.StandardSave(state), custom_metadata=metadata)
+            self._manager.save(
+                step, args=ocp.args.StandardSave(_on_disk(state)), custom_metadata=metadata
+            )
             self._manager.wait_until_finished()
         except Exception as e:  # orbax and tensorstore wrap OS errors in several types
             with contextlib.suppress(Exception):  # It may report the same error again.
@@ -198,8 +210,9 @@ class Checkpointer:
 
     def _restore_checked(self, like: TrainState, step: int) -> tuple[TrainState, dict]:
         info = self._read_info(step)
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
-        state = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _on_disk(like))
+        restored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        state = TrainState(**restored)
         digest = info.pop("digest", None)  # None: written before digests were recorded.
         if digest is not None and digest != state_digest(state):
             raise ValueError("its contents differ from the digest recorded when it was saved")

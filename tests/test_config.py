@@ -14,7 +14,19 @@ def test_demo_flagfile_matches_the_built_in_preset():
     )
 
 
-@pytest.mark.parametrize("name", ["blender_paper", "blender_cpu", "demo"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "blender_paper",
+        "blender_cpu",
+        "demo",
+        "llff_paper",
+        "llff_cpu",
+        "blender_cpu_occupancy",
+        "blender_paper_occupancy",
+        "llff_cpu_occupancy",
+    ],
+)
 def test_presets_are_valid_configs(name):
     values = config_lib.read_flagfile(REPO_ROOT / "experiments" / f"{name}.flags")
     Config(**values).validate()

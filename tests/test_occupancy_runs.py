@@ -227,3 +227,22 @@ def test_two_devices_train_and_render_like_one(reference_run, occupancy_config, 
     image = model.render_image(state.params, test_rays, config, config.chunk, None, state.grid)
     np.testing.assert_allclose(out["rgb"], image["rgb"], atol=1e-5)
     np.testing.assert_array_equal(out["samples"], image["samples"])
+
+
+def test_hierarchical_checkpoints_keep_the_layout_without_a_grid(tiny_config, tmp_path):
+    """Checkpoints of the hierarchical sampler hold step, params and opt_state only, as
+    before the grid existed, so older runs still restore (and restoring the old tree
+    from a new checkpoint works)."""
+    import orbax.checkpoint as ocp
+
+    state = training.init_state(tiny_config)
+    assert state.grid is None
+    checkpointer = checkpoints.Checkpointer(tmp_path, writer=True)
+    checkpointer.save(state)
+    checkpointer.close()
+    old_layout = {"step": state.step, "params": state.params, "opt_state": state.opt_state}
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, old_layout)
+    manager = ocp.CheckpointManager(tmp_path / "checkpoints")
+    restored = manager.restore(0, args=ocp.args.StandardRestore(abstract))
+    manager.close()
+    assert _leaves_equal(restored, old_layout)
