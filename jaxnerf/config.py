@@ -381,12 +381,20 @@ class Config:
         return cls(**values)
 
 
-# The built-in scene's preset: the README's first command, under 10 minutes on 2 CPU
-# cores. experiments/demo.flags holds the same values (a test keeps them equal).
+# The built-in scene's preset: the README's first command, about 4.5 minutes on 2 CPU
+# cores with the occupancy sampler (27.1 dB; the hierarchical sampler's demo,
+# experiments/demo_hierarchical.flags, reached 22.3 dB in 5.6 minutes).
+# experiments/demo.flags holds the same values (a test keeps them equal).
 DEMO_PRESET: dict[str, Any] = {
-    "batch_size": 1024,
-    "num_coarse_samples": 32,
-    "num_fine_samples": 32,
+    "sampler": "occupancy",
+    "grid_update_cells": 524288,
+    "grid_warmup_steps": 128,
+    "grid_decay": 0.6,
+    "march_steps": 384,
+    "samples_per_ray": 11,
+    "random_background": True,
+    "batch_size": 4096,
+    "mixed_precision": True,
     "net_depth": 4,
     "net_width": 128,
     "skip_layer": 2,
@@ -394,9 +402,9 @@ DEMO_PRESET: dict[str, Any] = {
     "lr_init": 2e-3,
     "lr_final": 1e-4,
     "lr_warmup_steps": 50,
-    "max_steps": 700,
+    "max_steps": 1200,
     "print_every": 100,
-    "checkpoint_every": 350,
+    "checkpoint_every": 600,
     "near": 2.0,
     "far": 6.0,
     # The built-in scene is rendered through pixel centres, as a real renderer does.
