@@ -377,3 +377,42 @@ def test_a_sweep_can_sweep_the_sampler():
         (("sampler", "hierarchical"),),
         (("sampler", "occupancy"),),
     ]
+
+
+def _looking_at_origin(centres):
+    """[N, 4, 4] OpenGL poses at the centres, each looking at the origin."""
+    poses = []
+    for centre in np.asarray(centres, float):
+        back = centre / np.linalg.norm(centre)
+        right = np.cross([0.0, 0.0, 1.0], back)
+        right /= np.linalg.norm(right)
+        up = np.cross(back, right)
+        pose = np.eye(4)
+        pose[:3, :3] = np.stack([right, up, back], axis=-1)
+        pose[:3, 3] = centre
+        poses.append(pose)
+    return np.stack(poses)
+
+
+def test_box_warnings_name_cameras_inside_and_a_box_nobody_sees():
+    ring = _looking_at_origin([[4, 0, 1], [0, 4, 1], [-4, 0, 1], [0, -4, 1]])
+    box = ((-1.5,) * 3, (1.5,) * 3)
+    assert grid_lib.box_warnings(box, ring) == []
+    (inside,) = grid_lib.box_warnings(((-5.0,) * 3, (5.0,) * 3), ring)
+    assert "4 of 4 cameras are inside" in inside and "--grid_box" in inside
+    (elsewhere,) = grid_lib.box_warnings(((10.0,) * 3, (11.0,) * 3), ring)
+    assert "no camera looks at" in elsewhere
+
+
+def test_check_reports_the_grid_box(tmp_path):
+    from jaxnerf import check, scene
+
+    root = scene.write_builtin_scene(
+        tmp_path / "s", image_size=8, num_train=2, num_val=1, num_test=1
+    )
+    config = Config(data_dir=str(root), sampler="occupancy").validate()
+    summary = check.check_scene(config)
+    assert "occupancy grid: 128^3 cells over [-1.5, -1.5, -1.5] to [1.5, 1.5, 1.5]" in summary
+    assert "warning" not in summary
+    inside = check.check_scene(dataclasses.replace(config, grid_box="10"))
+    assert "cameras are inside the occupancy grid's box" in inside

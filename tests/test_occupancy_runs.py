@@ -146,7 +146,13 @@ def test_eval_and_render_use_the_saved_grid(reference_run, occupancy_config):
     rays = datasets.camera_rays(
         test.height, test.width, test.focal, test.camera_to_worlds[0], config
     )
+    metrics_path = train_dir / "with_grid" / f"eval_test_{MAX_STEPS}" / "metrics.json"
+    saved = json.loads(metrics_path.read_text())
+    assert saved["samples_per_ray"] == pytest.approx(
+        np.mean([row["samples_per_ray"] for row in saved["images"]])
+    )
     direct = model.render_image(state.params, rays, config, config.chunk, grid=state.grid)
+    assert saved["images"][0]["samples_per_ray"] == pytest.approx(np.mean(direct["samples"]))
     np.testing.assert_allclose(
         result["images"][0]["psnr"],
         float(-10 * np.log10(np.mean((np.clip(direct["rgb"], 0, 1) - test.images[0]) ** 2))),
