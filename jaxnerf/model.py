@@ -305,6 +305,15 @@ def render_rays(
     return [coarse, fine]
 
 
+def _packed_points(
+    rays: Rays, ray_index: jnp.ndarray, t: jnp.ndarray, config: Config
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Rows [S] of packed samples (unused slots clipped) and their encoded points [S, dx]."""
+    rows = jnp.minimum(ray_index, rays.origins.shape[0] - 1)
+    points = rays.origins[rows] + t[:, None] * rays.directions[rows]
+    return rows, encoding.positional_encoding(points, config.num_freqs_xyz, config.include_input)
+
+
 def packed_field(params: Params, rays: Rays, config: Config) -> marching.Field:
     """The occupancy sampler's network as a function of packed samples of `rays`.
 
@@ -313,7 +322,6 @@ def packed_field(params: Params, rays: Rays, config: Config) -> marching.Field:
       sigmoid, raw density [S]); ray indices past the batch (unused slots) are clipped.
     """
     mlp = make_mlp(config)
-    batch = rays.origins.shape[0]
     viewdirs_enc = None
     if config.use_viewdirs:  # Encoded once per ray, gathered per sample.
         viewdirs_enc = encoding.positional_encoding(
@@ -321,11 +329,7 @@ def packed_field(params: Params, rays: Rays, config: Config) -> marching.Field:
         )
 
     def field(ray_index: jnp.ndarray, t: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-        rows = jnp.minimum(ray_index, batch - 1)
-        points = rays.origins[rows] + t[:, None] * rays.directions[rows]
-        points_enc = encoding.positional_encoding(
-            points, config.num_freqs_xyz, config.include_input
-        )
+        rows, points_enc = _packed_points(rays, ray_index, t, config)
         dirs = None if viewdirs_enc is None else viewdirs_enc[rows]
         raw_rgb, raw_density = mlp.apply({"params": params}, points_enc[:, None, :], dirs)
         return jax.nn.sigmoid(raw_rgb[:, 0]), raw_density[:, 0]
@@ -336,14 +340,9 @@ def packed_field(params: Params, rays: Rays, config: Config) -> marching.Field:
 def packed_density(params: Params, rays: Rays, config: Config) -> marching.DensityField:
     """packed_field's raw density alone (the trunk of the network, no colour branch)."""
     mlp = make_mlp(config)
-    batch = rays.origins.shape[0]
 
     def density(ray_index: jnp.ndarray, t: jnp.ndarray) -> jnp.ndarray:
-        rows = jnp.minimum(ray_index, batch - 1)
-        points = rays.origins[rows] + t[:, None] * rays.directions[rows]
-        points_enc = encoding.positional_encoding(
-            points, config.num_freqs_xyz, config.include_input
-        )
+        _, points_enc = _packed_points(rays, ray_index, t, config)
         raw = mlp.apply({"params": params}, points_enc[:, None, :], None, density_only=True)
         return raw[:, 0]
 
