@@ -202,6 +202,13 @@ def init_params(key: jax.Array, config: Config) -> Params:
     Returns: {"coarse": ..., "fine": ...} (no "fine" when num_fine_samples is 0);
       {"field": ...} with the occupancy sampler.
     """
+    return _init_params(key, config.for_compile())
+
+
+# One program instead of the dozens of one-operation programs Flax's init compiles
+# when run op by op (seconds on a 2-core CPU).
+@functools.partial(jax.jit, static_argnames="config")
+def _init_params(key: jax.Array, config: Config) -> Params:
     mlp = make_mlp(config)
     points = jnp.zeros((1, 1, encoding.encoded_size(3, config.num_freqs_xyz, config.include_input)))
     dirs = jnp.zeros((1, encoding.encoded_size(3, config.num_freqs_dir, config.include_input)))

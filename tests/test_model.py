@@ -9,6 +9,10 @@ from jaxnerf import encoding, model, rays, reference
 from jaxnerf.config import Config
 
 
+# Compiled as one program: op by op, the forward pass compiles dozens of tiny ones.
+render_rays = jax.jit(model.render_rays, static_argnames="config")
+
+
 def _random_rays(n, seed=0):
     rng = np.random.default_rng(seed)
     origins = rng.normal(size=(n, 3)).astype(np.float32) * 0.1 + [0, 0, 4]
@@ -20,7 +24,7 @@ def test_chunked_render_equals_unchunked(tiny_config):
     params = model.init_params(jax.random.key(0), tiny_config)
     batch = _random_rays(250)  # Not a multiple of the chunk: the last is padded.
     chunked = model.render_image(params, batch, tiny_config, chunk=96)
-    whole = model.render_rays(params, batch, tiny_config)[-1]
+    whole = render_rays(params, batch, tiny_config)[-1]
     np.testing.assert_allclose(chunked["rgb"], whole.rgb, atol=1e-6)
     np.testing.assert_allclose(chunked["depth"], whole.depth, atol=1e-5)
     np.testing.assert_allclose(chunked["acc"], whole.acc, atol=1e-6)
@@ -49,7 +53,7 @@ def test_without_fine_network_or_viewdirs(tiny_config):
     cfg = dataclasses.replace(tiny_config, num_fine_samples=0, use_viewdirs=False)
     params = model.init_params(jax.random.key(0), cfg)
     assert set(params) == {"coarse"} and "feature" not in params["coarse"]
-    results = model.render_rays(
+    results = render_rays(
         params, _random_rays(4), cfg, model.draw_noise(jax.random.key(1), 4, cfg)
     )
     assert len(results) == 1 and results[0].weights.shape == (4, cfg.num_coarse_samples)

@@ -49,13 +49,14 @@ def trained_params(config):
 # The plain NeRF compiled (op by op it is slow), like the fast path it is compared with.
 plain_render = jax.jit(reference.render, static_argnames="config")
 plain_step = jax.jit(reference.train_step, static_argnames="config")
+fast_render = jax.jit(model.render_rays, static_argnames="config")
 
 
 def test_randomized_pass_matches_the_plain_nerf(config, trained_params):
     params = trained_params
     batch = _rays(24)
     noise = model.draw_noise(jax.random.key(3), 24, config)
-    fast = model.render_rays(params, batch, config, noise)
+    fast = fast_render(params, batch, config, noise)
     plain = plain_render(params, batch, config, noise)
     for result, (color, depth, acc, weights) in zip(fast, plain, strict=True):
         np.testing.assert_allclose(result.rgb, color, atol=2e-5)
@@ -129,8 +130,8 @@ def test_mixed_precision_stays_close_and_keeps_float32_state(config, trained_par
     params = trained_params
     batch = _rays(24)
     bf16 = dataclasses.replace(config, mixed_precision=True)
-    exact = model.render_rays(params, batch, config)[-1]
-    mixed = model.render_rays(params, batch, bf16)[-1]
+    exact = fast_render(params, batch, config)[-1]
+    mixed = fast_render(params, batch, bf16)[-1]
     assert mixed.rgb.dtype == jnp.float32 and mixed.weights.dtype == jnp.float32
     # bfloat16 keeps 8 bits of mantissa: colours agree to about 1%, not to 1e-6.
     np.testing.assert_allclose(mixed.rgb, exact.rgb, atol=3e-2)
