@@ -6,12 +6,18 @@ import pathlib
 import shutil
 import tempfile
 
-# The suite compiles many tiny programs and runs few steps of each: LLVM's cheapest
-# optimization level compiles faster (the suite ran about a fifth faster). Set
-# before jax starts its backend; subprocesses started by tests inherit it. The tests
-# compare code paths compiled alike, so none depends on the level.
+# The suite compiles many tiny programs and runs few steps of each, so compile time
+# is most of its time: LLVM's cheapest optimization level (the suite ran about a fifth
+# faster) and XLA's older CPU fusion code generator (the tiny train step compiles in
+# about half the time, 3 s instead of 5-10 s on the 2-core machine) compile faster.
+# Set before jax starts its backend; subprocesses started by tests inherit them. The
+# tests compare code paths compiled alike, so none depends on these settings.
 os.environ["XLA_FLAGS"] = " ".join(
-    [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]
+    [
+        os.environ.get("XLA_FLAGS", ""),
+        "--xla_backend_optimization_level=0",
+        "--xla_cpu_use_fusion_emitters=false",
+    ]
 ).strip()
 
 # One persistent compilation cache for the session and the processes its tests start:

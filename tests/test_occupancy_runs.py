@@ -203,11 +203,12 @@ def test_two_devices_train_and_render_like_one(reference_run, occupancy_config, 
     state = checkpointer.restore(training.init_state(occupancy_config), step=steps)
     checkpointer.close()
 
-    env = {k: v for k, v in os.environ.items() if "proxy" not in k.lower() and k != "XLA_FLAGS"}
+    env = {k: v for k, v in os.environ.items() if "proxy" not in k.lower()}
     env.update(
         JAX_PLATFORMS="cpu",
         PYTHONPATH=str(REPO_ROOT),
-        XLA_FLAGS="--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0",
+        # The suite's compile settings (conftest.py), then two devices.
+        XLA_FLAGS=f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2",
     )
     values = json.dumps(dataclasses.asdict(occupancy_config))
     result = subprocess.run(

@@ -56,8 +56,11 @@ def plain_run(odd_config):
 
 def _clean_env(**extra):
     """The environment of a child jax process: CPU, this checkout, no proxies."""
-    env = {k: v for k, v in os.environ.items() if "proxy" not in k.lower() and k != "XLA_FLAGS"}
+    env = {k: v for k, v in os.environ.items() if "proxy" not in k.lower()}
+    # The suite's compile settings (conftest.py), and the test's own flags after them.
+    xla_flags = " ".join([env.get("XLA_FLAGS", ""), extra.pop("XLA_FLAGS", "")]).strip()
     env.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO_ROOT), PYTHONUNBUFFERED="1", **extra)
+    env["XLA_FLAGS"] = xla_flags
     return env
 
 
