@@ -162,10 +162,11 @@ def test_llff_trains_and_renders_a_spiral(fern_dir, tiny_config, tmp_path):
     assert (out / "rgb.gif").is_file() and (out / "depth_001.png").is_file()
     assert iio.imread(out / "rgb_000.png").shape[:2] == (378 // 3, 504 // 3)
     # The held-out views' metrics, recomputed from the written PNGs against the files:
-    # LLFF holds out every 8th image (--llff_hold=8), in file-name order.
-    evaluation.evaluate(cfg, state.params, 2, "test")
+    # LLFF holds out every 8th image (--llff_hold=8), in file-name order. The first two
+    # of fern's three (image000, image008) show the order and keep the test short.
+    evaluation.evaluate(cfg, state.params, 2, "test", max_images=2)
     files = sorted(p for p in (fern_dir / "images_8").iterdir() if p.suffix.lower() == ".png")
-    truths = [iio.imread(p)[..., :3].astype(np.float64) / 255.0 for p in files[::8]]
+    truths = [iio.imread(p)[..., :3].astype(np.float64) / 255.0 for p in files[:9:8]]
     _check_against_pngs(tmp_path / "eval_test_2", truths)
 
 
