@@ -18,6 +18,10 @@ from jaxnerf.rays import Rays, unit_vectors
 BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 
 
+# The march compiled as one program (op by op it compiles dozens of tiny ones).
+march = jax.jit(marching.march, static_argnames="config")
+
+
 def _config(**changes):
     values = dict(
         sampler="occupancy",
@@ -89,7 +93,7 @@ def test_all_occupied_march_equals_dense_quadrature_forward_and_gradients():
     rays = _rays(48)
     occupied = jnp.ones((4**3,), bool)
     jitter = jax.random.uniform(jax.random.key(3), (48,))
-    marched = marching.march(rays, occupied, config, jitter)
+    marched = march(rays, occupied, config, jitter)
     assert bool(jnp.any(marched.keep)) and not bool(jnp.all(marched.keep))
 
     def dense(theta):
@@ -102,7 +106,7 @@ def test_all_occupied_march_equals_dense_quadrature_forward_and_gradients():
         return result.rgb, result.acc, result.fits
 
     theta = _theta()
-    dense_rgb, dense_acc = dense(theta)
+    dense_rgb, dense_acc = jax.jit(dense)(theta)
     assert float(dense_acc.max()) > 0.5  # Some rays gather real opacity.
     for compaction in ("packed", "per_ray"):
         rgb, acc, fits = jax.jit(packed, static_argnums=1)(theta, compaction)
@@ -164,8 +168,8 @@ def test_one_occupied_cell_holds_every_sample_and_a_slab_gives_the_closed_form()
     jitter = jax.random.uniform(jax.random.key(0), (4,))
     result = jax.jit(lambda: marching.train_pass(slab, rays, occupied, config, jitter))()
     # The samples train_pass evaluated: the same march and pack, outside it.
-    marched = marching.march(rays, occupied, config, jitter)
-    pack = sampling.pack_samples(marched.keep, 4 * 64)
+    marched = march(rays, occupied, config, jitter)
+    pack = jax.jit(sampling.pack_samples, static_argnums=1)(marched.keep, 4 * 64)
     used = np.asarray(pack.valid)
     rows = np.minimum(np.asarray(pack.ray_index), 3)[used]
     t = np.asarray(marched.t_vals)[rows, np.asarray(pack.step_index)[used]]
@@ -193,10 +197,11 @@ def test_grid_update_marks_the_cells_of_a_known_density_field():
         return jnp.where(jnp.linalg.norm(points, axis=-1) < radius, 50.0, 0.0)
 
     cells_per_update = resolution**3 // 4
+    update_grid = jax.jit(grid_lib.update_grid, static_argnums=(1, 4, 5))
     grid = grid_lib.init_grid(resolution).density
     key = jax.random.key(0)
     for update in range(4):  # Four updates visit every cell once.
-        grid = grid_lib.update_grid(
+        grid = update_grid(
             grid, ball, jax.random.fold_in(key, update), update, cells_per_update, BOX, 0.9
         )
     assert bool(jnp.all(grid >= 0))  # Every cell visited.
@@ -222,13 +227,13 @@ def test_grid_update_marks_the_cells_of_a_known_density_field():
 
     decayed = grid
     for update in range(4):
-        decayed = grid_lib.update_grid(decayed, moved, key, update, cells_per_update, BOX, 0.9)
+        decayed = update_grid(decayed, moved, key, update, cells_per_update, BOX, 0.9)
     old_only = (distance + half_diagonal < radius) & (
         np.linalg.norm(centres - 0.6, axis=-1) - half_diagonal > 0.3
     )
     np.testing.assert_allclose(np.asarray(decayed)[old_only], 0.9 * np.asarray(grid)[old_only])
     for update in range(4, 4 * 60):
-        decayed = grid_lib.update_grid(decayed, moved, key, update, cells_per_update, BOX, 0.9)
+        decayed = update_grid(decayed, moved, key, update, cells_per_update, BOX, 0.9)
     now = np.asarray(grid_lib.occupied_cells(decayed, step, 0.01, False)).reshape(occupied.shape)
     assert not np.any(now[old_only]) and np.any(now)
 
