@@ -31,6 +31,10 @@ SAFE_TO_CHANGE_ON_RESUME = frozenset(
         "group_rays",
         "eval_at_end",
         "eval_max_images",
+        # What training shows of itself, not what it trains.
+        "tensorboard",
+        "val_every",
+        "val_factor",
         "max_nonfinite_steps",
         # Where the processes meet, not what they compute: the global batch is the
         # same whatever the process count (see jaxnerf/ray_store.py).
@@ -50,6 +54,8 @@ SAFE_TO_CHANGE_ON_RESUME = frozenset(
 _NOT_COMPILED = (SAFE_TO_CHANGE_ON_RESUME - {"max_steps", "group_rays"}) | {
     "precrop_steps",
     "precrop_fraction",
+    "viewer",
+    "viewer_port",
 }
 
 
@@ -241,6 +247,31 @@ class Config:
     )
     eval_at_end: bool = _field(False, "Evaluate on the test split when training ends.")
     eval_max_images: int = _field(0, "Test images evaluated by eval_at_end (0: all).")
+    # Looking at training (README, "TensorBoard and validation renders").
+    tensorboard: bool = _field(
+        False,
+        "Also write TensorBoard event files to train_dir/tensorboard/ (the progress rows, "
+        "validation renders and eval_at_end's means), with tensorboardX: pip install -e "
+        "'.[tensorboard]'.",
+    )
+    val_every: int = _field(
+        0,
+        "Steps between renders of the validation view (the first val image, at 1/val_factor "
+        "of the training size) to train_dir/val/step_XXXXXX.png (truth | render | depth) "
+        "with a val_psnr row in metrics.jsonl (0: none).",
+    )
+    val_factor: int = _field(
+        2, "The validation view is rendered this many times smaller than the training images."
+    )
+    viewer: bool = _field(
+        False,
+        "Serve the live 3D viewer of the current parameters beside training on "
+        "http://127.0.0.1:<viewer_port>/ (viser: pip install -e '.[viewer]'; README, \"Live "
+        "viewer\"). It renders quarter-size frames only while a browser looks, in at most a "
+        "tenth of the time; on a 2-core CPU training ran 18% slower with a headless Chromium "
+        "tab open on it (0.2% with none).",
+    )
+    viewer_port: int = _field(8080, "Port of --viewer's server.")
     # Several hosts (see README, "Several devices and hosts").
     coordinator_address: str = _field(
         "",
@@ -293,6 +324,7 @@ class Config:
             "grid_warmup_steps",
             "cull_samples_per_ray",
             "num_train_images",
+            "skip_layer",
         ]
         for name in non_negative:
             if getattr(self, name) < 0:
@@ -318,8 +350,6 @@ class Config:
             raise ConfigError("--num_fine_samples > 0 needs --num_coarse_samples >= 3.")
         if not self.include_input and self.num_freqs_xyz == 0:
             raise ConfigError("--num_freqs_xyz=0 needs --include_input, or the MLP sees nothing.")
-        if not 0 <= self.skip_layer:
-            raise ConfigError(f"--skip_layer must be >= 0, got {self.skip_layer}.")
         if not (self.lr_init > 0 and self.lr_final > 0):
             raise ConfigError("--lr_init and --lr_final must be positive.")
         if not 0 < self.precrop_fraction <= 1:
@@ -329,7 +359,16 @@ class Config:
         self._validate_schedule()
         self._validate_occupancy()
         self._validate_processes()
+        self._validate_monitoring()
         return self
+
+    def _validate_monitoring(self) -> None:
+        if self.val_every < 0:
+            raise ConfigError(
+                f"--val_every must be >= 0 (0: no validation renders), got {self.val_every}."
+            )
+        if self.val_factor <= 0:
+            raise ConfigError(f"--val_factor must be a positive integer, got {self.val_factor}.")
 
     def _validate_schedule(self) -> None:
         if self.lr_schedule not in LR_SCHEDULES:

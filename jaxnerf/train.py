@@ -9,7 +9,9 @@ the randomness of step k depends only on (seed, k) and the state and the loop's
 counters are all in the checkpoint, the resumed run equals an uninterrupted one, however
 it was stopped (SIGKILL included). SIGINT/SIGTERM save a checkpoint and exit with 130.
 Progress goes to stdout and train_dir/metrics.jsonl (with rows for skipped non-finite
-steps and blank renders). See the README's "Faults and resuming".
+steps and blank renders). See the README's "Faults and resuming". --val_every renders
+a held-out view every N steps (jaxnerf/validation_view.py); --tensorboard also writes
+the rows and those renders as TensorBoard event files (jaxnerf/tensorboard_log.py).
 
 Every device is used, the batch split along rays (jaxnerf/devices.py);
 --coordinator_address, --num_processes and --process_id join several processes
@@ -36,7 +38,17 @@ import jax
 import jax.numpy as jnp
 from absl import app, flags
 
-from jaxnerf import checkpoints, devices, guards, ray_store, scene, training
+from jaxnerf import (
+    checkpoints,
+    devices,
+    guards,
+    ray_store,
+    scene,
+    tensorboard_log,
+    training,
+    validation_view,
+    viewer,
+)
 from jaxnerf import config as config_lib
 from jaxnerf import grid as grid_lib
 from jaxnerf.config import Config
@@ -76,6 +88,7 @@ def _resolved(path: str) -> str:
 
 _NOT_COMPARED_ON_RESUME = frozenset(
     {"train_dir", "allow_config_change", "coordinator_address", "num_processes", "process_id"}
+    | {"viewer", "viewer_port"}  # What this command shows of the run, not what it trains.
 )
 
 
@@ -313,8 +326,10 @@ def _prepare_train_dir(config: Config) -> None:
     if not devices.is_main_process():
         return
     try:
-        # The permission to change fields belongs to this command, not to the run.
-        dataclasses.replace(config, allow_config_change=False).save(config_path)
+        # The permission to change fields belongs to this command, not to the run, and
+        # so does the viewer beside it.
+        command_only = dict(allow_config_change=False, viewer=False, viewer_port=Config.viewer_port)
+        dataclasses.replace(config, **command_only).save(config_path)
     except OSError as e:
         raise ConfigError(
             f"Cannot write to --train_dir {train_dir} ({e}); pick a folder you can write to."
@@ -341,6 +356,10 @@ def _train(config: Config, until_step: int | None, stop: _StopRequest) -> traini
     train_dir = pathlib.Path(config.train_dir)
     # The batch is split over every device of every process (one code path for one);
     # refused before config.json is written, so the fixed command is no "changed config".
+    # So are a missing tensorboardX and a validation view that cannot be made.
+    if config.tensorboard:
+        tensorboard_log.require_tensorboardx()
+    val_view = validation_view.load_validation_view(config) if config.val_every else None
     mesh = devices.device_mesh()
     devices.check_divides("batch_size", config.batch_size, mesh)
     _prepare_train_dir(config)
@@ -377,23 +396,51 @@ def _train(config: Config, until_step: int | None, stop: _StopRequest) -> traini
         raise ConfigError(
             f"Cannot write checkpoints under --train_dir {train_dir} ({e})."
         ) from None
+    board = tensorboard_log.TensorBoardLog(
+        train_dir / tensorboard_log.FOLDER, config.tensorboard and devices.is_main_process()
+    )
+    live = None
     try:
+        live = _live_viewer(config, split)
         return _loop(
-            config, until_step, stop, checkpointer, (all_rays, all_pixels, layout), central_rays
+            config,
+            until_step,
+            stop,
+            checkpointer,
+            (all_rays, all_pixels, layout),
+            central_rays,
+            (board, val_view),
+            None if live is None else live.offer,
         )
     finally:
+        if live is not None:
+            live.close()
+        board.close()
         checkpointer.close()
+
+
+def _live_viewer(config: Config, split):
+    """--viewer: the browser view of the current parameters (jaxnerf/viewer.py), started;
+    None without --viewer."""
+    return viewer.start_beside_training(config, split) if config.viewer else None
 
 
 class _Progress:
     """Progress lines and metrics rows every --print_every steps and at the last step.
 
     rays/s counts steady-state steps only: the first step of an attempt, with its
-    compilation, is timed apart.
+    compilation, is timed apart, and so are validation renders. The rows also go to
+    TensorBoard (board), as train/<name>.
     """
 
-    def __init__(self, config: Config, last_step: int, log: _MetricsLog):
-        self.config, self.last_step, self.log = config, last_step, log
+    def __init__(
+        self,
+        config: Config,
+        last_step: int,
+        log: _MetricsLog,
+        board: tensorboard_log.TensorBoardLog | None = None,
+    ):
+        self.config, self.last_step, self.log, self.board = config, last_step, log, board
         self.restart()
 
     def restart(self) -> None:
@@ -410,12 +457,18 @@ class _Progress:
         if step % self.config.print_every == 0 or step == self.last_step:
             self._report(step, stats)
 
+    def leave_out(self, seconds: float) -> None:
+        """Time spent beside training (a validation render), kept out of rays/s."""
+        self.window_start += seconds
+
     def _report(self, step: int, stats: dict) -> None:
         elapsed = time.perf_counter() - self.window_start
         steps_per_sec = self.window_steps / elapsed if self.window_steps else float("nan")
         row = {k: float(v) for k, v in stats.items()}
         row.update(step=step, rays_per_sec=steps_per_sec * self.config.batch_size)
         self.log.append(row)
+        if self.board is not None:
+            self.board.scalars(step, {k: v for k, v in row.items() if k != "step"}, "train")
         eta = "?"
         if math.isfinite(steps_per_sec):
             eta = datetime.timedelta(seconds=int((self.last_step - step) / steps_per_sec))
@@ -436,12 +489,14 @@ class _Progress:
 
 class _Run:
     """What the training loop carries from step to step besides the train state: the
-    checkpointer, the metrics log, the stop request and the guards' counters."""
+    checkpointer, the metrics log, the stop request and the guards' counters, and what
+    shows the run: its TensorBoard log and validation view (monitors)."""
 
-    def __init__(self, config: Config, checkpointer, stop: _StopRequest, layout):
+    def __init__(self, config: Config, checkpointer, stop: _StopRequest, layout, monitors):
         self.config, self.checkpointer, self.stop, self.layout = config, checkpointer, stop, layout
         self.train_dir = pathlib.Path(config.train_dir)
         self.log = _MetricsLog(self.train_dir / "metrics.jsonl", enabled=devices.is_main_process())
+        self.board, self.val_view = monitors
         self.nonfinite = guards.NonfiniteGuard(config.max_nonfinite_steps)
         # Moving the run's folders aside on a restart is left to single-process runs.
         self.blank = guards.BlankGuard(config, can_restart=jax.process_count() == 1)
@@ -465,6 +520,7 @@ class _Run:
         self.stop.made(int(state.step))
         self.stop.saved(self.checkpointer.latest_step())
         self.log.drop_after(int(state.step))
+        self.board.start(after_step=int(state.step))
         return state
 
     def save(self, state: training.TrainState) -> None:
@@ -474,6 +530,23 @@ class _Run:
         with self.stop.busy():
             self.checkpointer.save(state, counters)
         self.stop.saved(int(state.step))
+
+    def validate(self, state: training.TrainState, step: int) -> float:
+        """Renders the validation view: its PNG, a val_psnr row, TensorBoard's val/psnr
+        and image. Returns the seconds it took."""
+        start = time.perf_counter()
+        image, psnr = validation_view.render_validation(
+            self.val_view, state.params, self.config, self.layout.mesh, state.grid
+        )
+        path = validation_view.panel_path(self.train_dir, step)
+        if devices.is_main_process():
+            validation_view.write_panel(path, image)
+        self.log.append({"step": step, "val_psnr": psnr})
+        self.board.scalars(step, {"psnr": psnr}, "val")
+        self.board.image(step, "val/truth_render_depth", image)
+        seconds = time.perf_counter() - start
+        print(f"step {step}: validation view psnr {psnr:.2f} ({seconds:.1f} s) -> {path}")
+        return seconds
 
     def check_step(self, step: int, stats: dict) -> guards.Verdict:
         """Runs the guards on a step's stats: logs, warns, raises; the blank verdict."""
@@ -512,6 +585,11 @@ class _Run:
         with self.stop.busy():
             self.checkpointer.move_all(aside / "checkpoints")
             self.log.move_to(aside / "metrics.jsonl")
+            self.board.move_to(aside / tensorboard_log.FOLDER)
+            renders = self.train_dir / validation_view.FOLDER
+            if devices.is_main_process() and renders.is_dir():
+                os.replace(renders, aside / validation_view.FOLDER)
+        self.board.start(after_step=0)
         self.blank.restart()
         self.nonfinite.in_a_row = 0
         seed = self.blank.seed
@@ -529,18 +607,21 @@ class _Run:
         return state
 
 
-def _loop(config, until_step, stop, checkpointer, store, central_rays):
+def _loop(config, until_step, stop, checkpointer, store, central_rays, monitors, on_step=None):
     """The training loop of train(), from the newest intact checkpoint on.
 
     store: (all_rays, all_pixels, layout) of devices.load_train_rays.
+    monitors: (TensorBoardLog, ValidationView or None without --val_every).
+    on_step: None, or called with (step, state) after each step (the live viewer's
+      Viewer.offer; cheap unless a browser is watching).
     """
     all_rays, all_pixels, layout = store
-    run = _Run(config, checkpointer, stop, layout)
+    run = _Run(config, checkpointer, stop, layout, monitors)
     state = run.restore()
     step = int(state.step)
     last_step = config.max_steps if until_step is None else min(until_step, config.max_steps)
     compile_config = run.blank.attempt_config.for_compile()
-    progress = _Progress(config, last_step, run.log)
+    progress = _Progress(config, last_step, run.log, run.board)
     while step < last_step:
         if devices.any_process(stop.signal_name is not None):
             stop.signal_name = stop.signal_name or "A stop signal to another process"
@@ -558,6 +639,10 @@ def _loop(config, until_step, stop, checkpointer, store, central_rays):
             progress.restart()
             continue
         progress.step_done(step, stats)
+        if on_step is not None:
+            on_step(step, state)
+        if config.val_every and step % config.val_every == 0:
+            progress.leave_out(run.validate(state, step))
         if step % config.checkpoint_every == 0 or step == last_step:
             run.save(state)
     return state
@@ -567,21 +652,30 @@ def define_flags() -> None:
     config_lib.define_flags()
 
 
+def evaluate_at_end(config: Config, state: training.TrainState) -> dict:
+    """--eval_at_end: evaluates the final state on the test split (and with --tensorboard
+    writes the means to TensorBoard); returns the metrics."""
+    result = evaluate(
+        config,
+        state.params,
+        int(state.step),
+        "test",
+        None,
+        config.eval_max_images,
+        grid=state.grid,
+        lpips_weights=os.environ.get("JAXNERF_LPIPS_WEIGHTS") or None,
+    )
+    enabled = config.tensorboard and devices.is_main_process()
+    tensorboard_log.write_evaluation(config.train_dir, enabled, result)
+    return result
+
+
 def main(argv: list[str]) -> None:
     quiet_library_logs()
     config = resolve_config()
     state = train(config)
     if config.eval_at_end:
-        evaluate(
-            config,
-            state.params,
-            int(state.step),
-            "test",
-            None,
-            config.eval_max_images,
-            grid=state.grid,
-            lpips_weights=os.environ.get("JAXNERF_LPIPS_WEIGHTS") or None,
-        )
+        evaluate_at_end(config, state)
 
 
 if __name__ == "__main__":

@@ -9,8 +9,9 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 # The command-line apps; the sweep package counts as one app.
 APPS = {
     "jaxnerf.train", "jaxnerf.eval", "jaxnerf.render", "jaxnerf.check", "jaxnerf.lpips_weights",
-    "jaxnerf.mesh",
+    "jaxnerf.mesh", "jaxnerf.view",
     "experiments.benchmark", "experiments.sweep", "experiments.paper_table",
+    "experiments.viewer_overhead",
 }
 FILE_READERS = {"jaxnerf.datasets", "jaxnerf.scene", "jaxnerf.checkpoints", "jaxnerf.runs"}
 MAX_FUNCTION_LINES = 80

@@ -47,6 +47,10 @@ NOT_HASHED = frozenset(
         "chunk",
         "eval_at_end",
         "eval_max_images",
+        # What training shows of itself (TensorBoard, validation renders).
+        "tensorboard",
+        "val_every",
+        "val_factor",
         "coordinator_address",
         "num_processes",
         "process_id",

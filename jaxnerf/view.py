@@ -1,0 +1,69 @@
+"""Serves a live 3D view of a trained run in the browser (viser).
+
+    python -m jaxnerf.view --train_dir=runs/lego [--port=8080] [--host=127.0.0.1]
+
+Open the printed URL; drag to orbit, scroll to zoom, WASD/arrows to fly. The view
+renders the newest checkpoint progressively (a quarter resolution while the camera
+moves, the full frame once it rests); the side panel picks RGB, depth or opacity, the
+resolution, and the sampler's render-time settings, and saves the frame as
+train_dir/view/frame_XXXX.png. The training cameras are drawn with their images;
+clicking one moves the camera there. Needs viser: pip install 'jaxnerf[viewer]'.
+Ctrl-C stops the server.
+"""
+
+from __future__ import annotations
+
+import threading
+
+from absl import app, flags
+
+from jaxnerf import datasets, viewer
+from jaxnerf.errors import ConfigError, run_main
+from jaxnerf.runs import quiet_library_logs, restore_run
+
+
+def define_flags() -> None:
+    flags.DEFINE_string("train_dir", None, "Run folder written by jaxnerf.train.")
+    flags.DEFINE_string("data_dir", "", "Scene folder (default: the one the run trained on).")
+    flags.DEFINE_integer("port", 8080, "Port to serve the viewer on (0: any free one).")
+    flags.DEFINE_string(
+        "host", "127.0.0.1", "Address to listen on (0.0.0.0: every interface, e.g. over a LAN)."
+    )
+    flags.DEFINE_integer("chunk", 0, "Rays per render call (0: the run's --chunk, else 4096).")
+    flags.mark_flag_as_required("train_dir")
+
+
+def load_viewer(train_dir: str, data_dir: str, host: str, port: int, chunk: int = 0):
+    """The viewer of a run's newest checkpoint, not yet started; refuses a taken port
+    before loading anything, and a folder without checkpoints."""
+    viewer.require_viser()
+    viewer.check_port_free(host, port)
+    config, state = restore_run(train_dir, data_dir)
+    split = datasets.load_split(config, "train")
+    live = viewer.Viewer(config, split, host, port, chunk=chunk)
+    live.set_model(int(state.step), state.params, state.grid)
+    return live
+
+
+def main(argv: list[str]) -> None:
+    quiet_library_logs()
+    FLAGS = flags.FLAGS
+    if FLAGS.chunk < 0:
+        raise ConfigError(f"--chunk must be >= 0, got {FLAGS.chunk}.")
+    live = load_viewer(FLAGS.train_dir, FLAGS.data_dir, FLAGS.host, FLAGS.port, FLAGS.chunk)
+    live.start()
+    print(
+        f"Viewing {live.config.train_dir} (step {live.step}) at {live.url}  (Ctrl-C stops)",
+        flush=True,
+    )
+    try:
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        print("Viewer stopped.")
+    finally:
+        live.close()
+
+
+if __name__ == "__main__":
+    define_flags()
+    app.run(lambda argv: run_main(main, argv))
