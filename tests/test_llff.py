@@ -162,11 +162,12 @@ def test_llff_trains_and_renders_a_spiral(fern_dir, tiny_config, tmp_path):
     assert (out / "rgb.gif").is_file() and (out / "depth_001.png").is_file()
     assert iio.imread(out / "rgb_000.png").shape[:2] == (378 // 3, 504 // 3)
     # The held-out views' metrics, recomputed from the written PNGs against the files:
-    # LLFF holds out every 8th image (--llff_hold=8), in file-name order. The first two
-    # of fern's three (image000, image008) show the order and keep the test short.
-    evaluation.evaluate(cfg, state.params, 2, "test", max_images=2)
+    # LLFF holds out every 8th image (--llff_hold=8), in file-name order: the first is
+    # image000 (the hold-out order is tested on a generated scene in test_datasets.py;
+    # one 504x378 view keeps this test short).
+    evaluation.evaluate(cfg, state.params, 2, "test", max_images=1)
     files = sorted(p for p in (fern_dir / "images_8").iterdir() if p.suffix.lower() == ".png")
-    truths = [iio.imread(p)[..., :3].astype(np.float64) / 255.0 for p in files[:9:8]]
+    truths = [iio.imread(p)[..., :3].astype(np.float64) / 255.0 for p in files[:1]]
     _check_against_pngs(tmp_path / "eval_test_2", truths)
 
 
