@@ -433,7 +433,7 @@ class Table:
 def _metric_cells(paper: Figures | None, ours: Figures | None, compare: bool) -> list[Any]:
     """paper, ours, ours - paper for each metric; no difference unless `compare`."""
     cells: list[Any] = []
-    for i, metric in enumerate(_DIGITS):
+    for i in range(len(_DIGITS)):
         published = None if paper is None else paper[i]
         mine: Any = None if ours is None else ours[i]
         if ours is not None and mine is None:

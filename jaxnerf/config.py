@@ -408,7 +408,7 @@ class Config:
                 f"--grid_resolution={self.grid_resolution} is over 1024 (a 2^30-cell grid); "
                 "128 or 256 is plenty."
             )
-        self.grid_bounds  # Parses --grid_box, raising ConfigError when malformed.
+        _ = self.grid_bounds  # Parses --grid_box, raising ConfigError when malformed.
 
     @property
     def grid_bounds(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:

@@ -24,6 +24,7 @@ from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.images import depth_colors, to_uint8
 from jaxnerf.runs import quiet_library_logs, restore_run
 
+
 def path_poses(
     config: Config, split: datasets.SceneSplit, num_frames: int
 ) -> tuple[str, np.ndarray]:

@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxnerf import grid as grid_lib
 from jaxnerf import devices, marching, model, ray_store
+from jaxnerf import grid as grid_lib
 from jaxnerf import rays as rays_lib
 from jaxnerf.config import Config
 from jaxnerf.metrics import mse_to_psnr

@@ -70,4 +70,5 @@ def test_every_app_refuses_words_that_are_not_flags(capsys):
     with pytest.raises(SystemExit) as stopped:
         run_main(called.append, ["jaxnerf.eval", "runs/lego"])
     assert stopped.value.code == 2 and not called
-    assert "Unexpected arguments ['runs/lego']; flags look like --name=value." in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "Unexpected arguments ['runs/lego']; flags look like --name=value." in err

@@ -117,7 +117,9 @@ def test_slab_calls_have_one_shape_and_progress_counts_planes():
         shapes.append(points.shape)
         return np.zeros(len(points))
 
-    surfaces.density_grid(field, BOUNDS, 10, chunk=4 * 100, progress=lambda d, t: done.append((d, t)))
+    surfaces.density_grid(
+        field, BOUNDS, 10, chunk=4 * 100, progress=lambda d, t: done.append((d, t))
+    )
     assert shapes == [(400, 3)] * 3
     assert done == [(4, 10), (8, 10), (10, 10)]
 

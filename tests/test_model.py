@@ -8,7 +8,6 @@ import numpy as np
 from jaxnerf import encoding, model, rays, reference
 from jaxnerf.config import Config
 
-
 # Compiled as one program: op by op, the forward pass compiles dozens of tiny ones.
 render_rays = jax.jit(model.render_rays, static_argnames="config")
 

@@ -67,14 +67,6 @@ results_scene_mean.csv (and results.md) the mean over the scenes of each setting
 # (the locked child processes), results and report (the tables and plots), cli (the
 # flags and main; __main__ runs it). The docstring above is --help's usage text.
 
-from experiments.sweep.base import (
-    check_scene,
-    read_base,
-    resolve_data_dir,
-    scene_candidates,
-    scene_problem,
-)
-from experiments.sweep.cli import define_flags, main
 from experiments.sweep.axes import (
     MANAGED_FIELDS,
     Axis,
@@ -89,6 +81,14 @@ from experiments.sweep.axes import (
     parse_value,
     parse_variants,
 )
+from experiments.sweep.base import (
+    check_scene,
+    read_base,
+    resolve_data_dir,
+    scene_candidates,
+    scene_problem,
+)
+from experiments.sweep.cli import define_flags, main
 from experiments.sweep.plan import (
     HASH_LENGTH,
     MAX_NAME_LENGTH,

@@ -19,6 +19,7 @@ import string
 from collections.abc import Sequence
 from typing import Any
 
+from experiments.sweep.axes import Axis, Point, parse_grid, parse_seeds, parse_sets, parse_variants
 from experiments.sweep.base import (
     check_scene,
     read_base,
@@ -26,7 +27,6 @@ from experiments.sweep.base import (
     scene_candidates,
     scene_problem,
 )
-from experiments.sweep.axes import Axis, Point, parse_grid, parse_seeds, parse_sets, parse_variants
 from jaxnerf import config as config_lib
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, DataError
