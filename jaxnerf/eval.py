@@ -7,7 +7,9 @@ Restores the newest checkpoint and the run's saved config, renders every image o
 the split, and writes train_dir/eval_<split>_<step>/ with rgb_*, depth_* and acc_*
 PNGs and metrics.json (mean psnr and ssim at the top, then one row per image; with
 LPIPS weights, from --lpips_weights or $JAXNERF_LPIPS_WEIGHTS, also lpips; with the
-occupancy sampler also the network evaluations per ray, samples_per_ray).
+occupancy sampler also the network evaluations per ray, samples_per_ray). A run
+trained with --tensorboard also gets the means in its TensorBoard folder
+(train_dir/tensorboard/eval_<split>/, at the checkpoint's step).
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ import os
 
 from absl import app, flags
 
-from jaxnerf import datasets
+from jaxnerf import datasets, tensorboard_log
+from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.evaluation import LPIPS_WEIGHTS_ENV, evaluate
 from jaxnerf.runs import quiet_library_logs, restore_run
@@ -43,16 +46,30 @@ def main(argv: list[str]) -> None:
     if FLAGS.chunk < 0 or FLAGS.max_images < 0:
         raise ConfigError("--chunk and --max_images must be >= 0.")
     config, state = restore_run(FLAGS.train_dir, FLAGS.data_dir)
-    evaluate(
+    evaluate_run(
+        config, state, FLAGS.split, FLAGS.chunk, FLAGS.max_images, FLAGS.lpips_weights or None
+    )
+
+
+def evaluate_run(
+    config: Config, state, split: str, chunk: int, max_images: int, lpips_weights: str | None
+) -> dict:
+    """Evaluates a restored run's state on a split; with the run's --tensorboard, also
+    writes the means to its TensorBoard folder. Returns the metrics."""
+    if config.tensorboard:
+        tensorboard_log.require_tensorboardx()  # Refused before the evaluation, not after.
+    result = evaluate(
         config,
         state.params,
         int(state.step),
-        FLAGS.split,
-        FLAGS.chunk,
-        FLAGS.max_images,
+        split,
+        chunk,
+        max_images,
         grid=state.grid,
-        lpips_weights=FLAGS.lpips_weights or None,
+        lpips_weights=lpips_weights,
     )
+    tensorboard_log.write_evaluation(config.train_dir, config.tensorboard, result)
+    return result
 
 
 if __name__ == "__main__":

@@ -181,6 +181,24 @@ def test_evaluation_means_go_to_tensorboard_once_per_step(resumed_run):
         assert scalars == expected, reader
 
 
+def test_the_eval_app_adds_its_means_to_a_tensorboard_run(resumed_run):
+    from jaxnerf import eval as eval_app
+
+    cfg, state, *_ = resumed_run
+    train_dir = pathlib.Path(cfg.train_dir)
+    result = eval_app.evaluate_run(cfg, state, "val", 0, 1, None)
+    saved = json.loads((train_dir / "eval_val_8" / "metrics.json").read_text())
+    assert saved["psnr"] == result["psnr"] and saved["num_images"] == 1
+    expected = {f"eval_val/{name}": [(8, np.float32(saved[name]))] for name in ("psnr", "ssim")}
+    folder = train_dir / tensorboard_log.FOLDER / "eval_val"
+    for reader, scalars in _scalars_as_read(folder).items():
+        assert scalars == expected, reader
+    # A run trained without --tensorboard gets no event files from an evaluation.
+    plain = dataclasses.replace(cfg, tensorboard=False, train_dir=str(train_dir / "plain"))
+    eval_app.evaluate_run(plain, state, "val", 0, 1, None)
+    assert not (train_dir / "plain" / tensorboard_log.FOLDER).exists()
+
+
 def test_missing_tensorboardx_is_refused_before_anything_is_written(
     tiny_run, tmp_path, monkeypatch
 ):
