@@ -18,10 +18,9 @@ import os
 
 from absl import app, flags
 
-from jaxnerf import datasets, tensorboard_log
-from jaxnerf.config import Config
+from jaxnerf import datasets
 from jaxnerf.errors import ConfigError, run_main
-from jaxnerf.evaluation import LPIPS_WEIGHTS_ENV, evaluate
+from jaxnerf.evaluation import LPIPS_WEIGHTS_ENV, evaluate_run
 from jaxnerf.runs import quiet_library_logs, restore_run
 
 
@@ -49,27 +48,6 @@ def main(argv: list[str]) -> None:
     evaluate_run(
         config, state, FLAGS.split, FLAGS.chunk, FLAGS.max_images, FLAGS.lpips_weights or None
     )
-
-
-def evaluate_run(
-    config: Config, state, split: str, chunk: int, max_images: int, lpips_weights: str | None
-) -> dict:
-    """Evaluates a restored run's state on a split; with the run's --tensorboard, also
-    writes the means to its TensorBoard folder. Returns the metrics."""
-    if config.tensorboard:
-        tensorboard_log.require_tensorboardx()  # Refused before the evaluation, not after.
-    result = evaluate(
-        config,
-        state.params,
-        int(state.step),
-        split,
-        chunk,
-        max_images,
-        grid=state.grid,
-        lpips_weights=lpips_weights,
-    )
-    tensorboard_log.write_evaluation(config.train_dir, config.tensorboard, result)
-    return result
 
 
 if __name__ == "__main__":

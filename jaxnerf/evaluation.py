@@ -14,7 +14,7 @@ import time
 import imageio.v3 as iio
 import numpy as np
 
-from jaxnerf import datasets, devices, lpips, metrics, model
+from jaxnerf import datasets, devices, lpips, metrics, model, tensorboard_log
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 from jaxnerf.images import depth_image, to_uint8
@@ -149,4 +149,32 @@ def evaluate(
         f"mean SSIM {result['ssim']:.4f}{lpips_text} over {count} images -> {out_dir}",
         flush=True,
     )
+    return result
+
+
+def evaluate_run(
+    config: Config,
+    state,
+    split_name: str = "test",
+    chunk: int | None = None,
+    max_images: int = 0,
+    lpips_weights: str | None = None,
+) -> dict:
+    """evaluate() of a run's train state (its params and grid); with the run's
+    --tensorboard, the means also go to its TensorBoard folder (eval_<split>/, at the
+    state's step). Returns the metrics. Train's --eval_at_end and jaxnerf.eval use it."""
+    if config.tensorboard:
+        tensorboard_log.require_tensorboardx()  # Refused before the evaluation, not after.
+    result = evaluate(
+        config,
+        state.params,
+        int(state.step),
+        split_name,
+        chunk,
+        max_images,
+        grid=state.grid,
+        lpips_weights=lpips_weights,
+    )
+    enabled = config.tensorboard and devices.is_main_process()
+    tensorboard_log.write_evaluation(config.train_dir, enabled, result)
     return result

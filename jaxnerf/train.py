@@ -53,7 +53,7 @@ from jaxnerf import config as config_lib
 from jaxnerf import grid as grid_lib
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, TrainingError, run_main
-from jaxnerf.evaluation import evaluate
+from jaxnerf.evaluation import evaluate_run
 from jaxnerf.runs import quiet_library_logs
 
 
@@ -655,19 +655,8 @@ def define_flags() -> None:
 def evaluate_at_end(config: Config, state: training.TrainState) -> dict:
     """--eval_at_end: evaluates the final state on the test split (and with --tensorboard
     writes the means to TensorBoard); returns the metrics."""
-    result = evaluate(
-        config,
-        state.params,
-        int(state.step),
-        "test",
-        None,
-        config.eval_max_images,
-        grid=state.grid,
-        lpips_weights=os.environ.get("JAXNERF_LPIPS_WEIGHTS") or None,
-    )
-    enabled = config.tensorboard and devices.is_main_process()
-    tensorboard_log.write_evaluation(config.train_dir, enabled, result)
-    return result
+    lpips_weights = os.environ.get("JAXNERF_LPIPS_WEIGHTS") or None
+    return evaluate_run(config, state, "test", None, config.eval_max_images, lpips_weights)
 
 
 def main(argv: list[str]) -> None:

@@ -3,7 +3,6 @@ one device against two, and evaluation and rendering with the saved grid."""
 
 import dataclasses
 import json
-import os
 import pathlib
 import re
 import signal
@@ -21,6 +20,7 @@ from jaxnerf import train as train_lib
 from jaxnerf.errors import ConfigError
 
 from .test_faults import _Trainer, _write_flagfile
+from .test_parallel import _clean_env
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 MAX_STEPS = 60
@@ -203,13 +203,7 @@ def test_two_devices_train_and_render_like_one(reference_run, occupancy_config, 
     state = checkpointer.restore(training.init_state(occupancy_config), step=steps)
     checkpointer.close()
 
-    env = {k: v for k, v in os.environ.items() if "proxy" not in k.lower()}
-    env.update(
-        JAX_PLATFORMS="cpu",
-        PYTHONPATH=str(REPO_ROOT),
-        # The suite's compile settings (conftest.py), then two devices.
-        XLA_FLAGS=f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2",
-    )
+    env = _clean_env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
     values = json.dumps(dataclasses.asdict(occupancy_config))
     result = subprocess.run(
         [sys.executable, "-c", _TWO_DEVICES_SCRIPT, values, str(tmp_path / "out.npz"), str(steps)],

@@ -19,7 +19,7 @@ from tensorboard.backend.event_processing import (
 )
 from tensorboard.util import tensor_util
 
-from jaxnerf import datasets, devices, metrics, model, tensorboard_log
+from jaxnerf import datasets, devices, evaluation, metrics, model, tensorboard_log
 from jaxnerf import train as train_lib
 from jaxnerf.errors import ConfigError
 from jaxnerf.images import to_uint8
@@ -181,12 +181,11 @@ def test_evaluation_means_go_to_tensorboard_once_per_step(resumed_run):
         assert scalars == expected, reader
 
 
-def test_the_eval_app_adds_its_means_to_a_tensorboard_run(resumed_run):
-    from jaxnerf import eval as eval_app
-
+def test_an_evaluation_adds_its_means_to_a_tensorboard_run(resumed_run):
+    # jaxnerf.eval's path: evaluation.evaluate_run of the restored state.
     cfg, state, *_ = resumed_run
     train_dir = pathlib.Path(cfg.train_dir)
-    result = eval_app.evaluate_run(cfg, state, "val", 0, 1, None)
+    result = evaluation.evaluate_run(cfg, state, "val", 0, 1, None)
     saved = json.loads((train_dir / "eval_val_8" / "metrics.json").read_text())
     assert saved["psnr"] == result["psnr"] and saved["num_images"] == 1
     expected = {f"eval_val/{name}": [(8, np.float32(saved[name]))] for name in ("psnr", "ssim")}
@@ -195,7 +194,7 @@ def test_the_eval_app_adds_its_means_to_a_tensorboard_run(resumed_run):
         assert scalars == expected, reader
     # A run trained without --tensorboard gets no event files from an evaluation.
     plain = dataclasses.replace(cfg, tensorboard=False, train_dir=str(train_dir / "plain"))
-    eval_app.evaluate_run(plain, state, "val", 0, 1, None)
+    evaluation.evaluate_run(plain, state, "val", 0, 1, None)
     assert not (train_dir / "plain" / tensorboard_log.FOLDER).exists()
 
 
