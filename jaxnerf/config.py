@@ -555,8 +555,8 @@ NDC_BOUNDS = {"near": 0.0, "far": 1.0}
 
 # --near/--far of datasets whose bounds are data, when the user gives none: dataset ->
 # function of --data_dir returning {"near": ..., "far": ...}. The readers fill it
-# (jaxnerf/datasets.py: DeepVoxels' mean camera distance -/+ 1), so that this module
-# reads no files; every app that builds a config imports them.
+# (jaxnerf/deepvoxels_reader.py: DeepVoxels' mean camera distance -/+ 1), so that this
+# module reads no files; every app that builds a config imports them (jaxnerf.datasets).
 BOUNDS_FROM_DATA: dict[str, Callable[[str], dict[str, float]]] = {}
 
 

@@ -16,7 +16,7 @@ import pathlib
 import imageio.v3 as iio
 import numpy as np
 
-from jaxnerf import datasets, metrics, model
+from jaxnerf import datasets, metrics, model, scene_files
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, DataError, TrainingError
 from jaxnerf.images import depth_colors, to_uint8
@@ -52,7 +52,7 @@ def load_validation_view(config: Config) -> ValidationView:
             "both (1: the training size)."
         )
     height, width = split.height // factor, split.width // factor
-    truth = datasets.downsample(split.images[:1], factor)[0]
+    truth = scene_files.downsample(split.images[:1], factor)[0]
     rays = datasets.camera_rays(
         height, width, split.focal / factor, split.camera_to_worlds[0], config
     )

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnerf import datasets, devices, model, viewer_camera
+from jaxnerf import devices, model, scene_files, viewer_camera
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 from jaxnerf.images import depth_colors, to_uint8
@@ -238,7 +238,7 @@ class Viewer:
     def __init__(
         self,
         config: Config,
-        split: datasets.SceneSplit,
+        split: scene_files.SceneSplit,
         host: str = "127.0.0.1",
         port: int = 8080,
         *,
@@ -638,7 +638,7 @@ class Viewer:
         return path
 
 
-def start_beside_training(config: Config, split: datasets.SceneSplit) -> Viewer:
+def start_beside_training(config: Config, split: scene_files.SceneSplit) -> Viewer:
     """The started viewer of `jaxnerf.train --viewer`, on 127.0.0.1:--viewer_port; the
     training loop hands it each step's state (Viewer.offer), and closes it."""
     if jax.process_count() > 1:

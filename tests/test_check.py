@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from jaxnerf import check, datasets
+from jaxnerf import camera_poses, check, scene_files
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 
@@ -33,7 +33,7 @@ def test_lego_summary_and_exit_code(lego_dir, tmp_path):
     text = result.stdout
     assert f"{lego_dir} (blender, --factor=1) is valid." in text
     positions = []
-    for split in datasets.SPLITS:
+    for split in scene_files.SPLITS:
         meta = json.loads((lego_dir / f"transforms_{split}.json").read_text())
         focal = 0.5 * 200 / math.tan(0.5 * meta["camera_angle_x"])
         count = len(meta["frames"])
@@ -47,7 +47,7 @@ def test_lego_summary_and_exit_code(lego_dir, tmp_path):
 def test_broken_lego_copy_exits_2_naming_the_frame(lego_dir, tmp_path):
     broken = tmp_path / "lego"
     broken.mkdir()
-    for split in datasets.SPLITS:
+    for split in scene_files.SPLITS:
         (broken / split).symlink_to(lego_dir / split)
         meta = json.loads((lego_dir / f"transforms_{split}.json").read_text())
         if split == "val":
@@ -79,7 +79,7 @@ def test_fern_summary(fern_dir):
 
 def _split(poses):
     poses = np.asarray(poses, np.float32)
-    return datasets.SceneSplit(
+    return scene_files.SceneSplit(
         images=np.zeros((len(poses), 2, 2, 3), np.float32),
         camera_to_worlds=poses,
         focal=2.0,
@@ -91,7 +91,7 @@ def _split(poses):
 def _two_cameras_facing_the_origin():
     above = np.eye(4)
     above[2, 3] = 4.0  # At (0, 0, 4), looking down -z: at the origin.
-    side = datasets.look_frame(np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), [3.0, 0, 0])
+    side = camera_poses.look_frame(np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), [3.0, 0, 0])
     return np.stack([above, side])
 
 
@@ -102,7 +102,7 @@ def test_pose_spread_closed_forms():
     assert spread.spread_deg == pytest.approx(45.0)
     np.testing.assert_allclose(spread.aim_deg, 0.0, atol=1e-5)
     np.testing.assert_allclose(spread.origin_depth, [4.0, 3.0])
-    below = datasets.look_frame(np.array([0, 0, -1.0]), np.array([0, 1.0, 0]), [0, 0, -4.0])
+    below = camera_poses.look_frame(np.array([0, 0, -1.0]), np.array([0, 1.0, 0]), [0, 0, -4.0])
     opposite = np.stack([_two_cameras_facing_the_origin()[0], below])  # Looking -z and +z.
     assert check.pose_spread(opposite).spread_deg == pytest.approx(180.0)
 
@@ -110,11 +110,11 @@ def test_pose_spread_closed_forms():
 def test_summary_warns_about_opencv_poses_and_near_far():
     poses = _two_cameras_facing_the_origin()
     config = Config(data_dir="scene")
-    splits = {name: _split(poses) for name in datasets.SPLITS}
+    splits = {name: _split(poses) for name in scene_files.SPLITS}
     assert "warning" not in check.summarize(config, splits)
     opencv = poses.copy()
     opencv[:, :3, 1:3] *= -1  # OpenCV axes: +y down, +z forward.
-    text = check.summarize(config, {name: _split(opencv) for name in datasets.SPLITS})
+    text = check.summarize(config, {name: _split(opencv) for name in scene_files.SPLITS})
     assert "warning: most cameras look away from the origin" in text
     text = check.summarize(Config(data_dir="scene", near=3.5), splits)
     assert "outside [--near, --far] = [3.5, 6] for 3 of 6 cameras" in text

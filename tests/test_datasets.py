@@ -7,8 +7,8 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
+from jaxnerf import blender_reader, datasets, scene, scene_files
 from jaxnerf import config as config_lib
-from jaxnerf import datasets, scene
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, DataError
 
@@ -16,14 +16,14 @@ LEGO_FOCAL = 0.5 * 200 / math.tan(0.5 * 0.6911112070083618)
 
 
 def test_lego_counts_shapes_focal(lego_dir):
-    train = datasets.load_blender(lego_dir, "train")
+    train = blender_reader.load_blender(lego_dir, "train")
     assert train.images.shape == (100, 200, 200, 3) and train.images.dtype == np.float32
     assert train.camera_to_worlds.shape == (100, 4, 4)
     assert train.focal == pytest.approx(LEGO_FOCAL, rel=1e-6)
     # Corners of lego frames are empty: white after compositing.
     np.testing.assert_allclose(train.images[:, 0, 0], 1.0, atol=1e-6)
     assert 0.1 < train.images.mean() < 0.95
-    test = datasets.load_blender(lego_dir, "test", factor=2, white_background=False)
+    test = blender_reader.load_blender(lego_dir, "test", factor=2, white_background=False)
     assert test.images.shape == (200, 100, 100, 3)
     assert test.focal == pytest.approx(LEGO_FOCAL / 2, rel=1e-6)
     np.testing.assert_allclose(test.images[:, 0, 0], 0.0, atol=1e-6)
@@ -31,14 +31,14 @@ def test_lego_counts_shapes_focal(lego_dir):
 
 def test_downsample_is_area_average():
     images = np.arange(2 * 4 * 6 * 1, dtype=np.float32).reshape(2, 4, 6, 1)
-    small = datasets.downsample(images, 2)
+    small = scene_files.downsample(images, 2)
     assert small.shape == (2, 2, 3, 1)
     assert small[0, 0, 0, 0] == pytest.approx(np.mean(images[0, :2, :2, 0]))
     assert small[1, 1, 2, 0] == pytest.approx(np.mean(images[1, 2:, 4:, 0]))
 
 
 def test_split_rays_match_image_layout():
-    split = datasets.SceneSplit(
+    split = scene_files.SceneSplit(
         images=np.random.default_rng(0).random((2, 3, 4, 3)).astype(np.float32),
         camera_to_worlds=np.stack([np.eye(4), np.eye(4)]).astype(np.float32),
         focal=2.0,
@@ -64,7 +64,7 @@ def _edit_json(path, fn):
 
 def _expect(match, *args, **kwargs):
     with pytest.raises(DataError, match=match):
-        datasets.load_blender(*args, **kwargs)
+        blender_reader.load_blender(*args, **kwargs)
 
 
 def test_missing_folder_and_file(tmp_path, scene_dir):
@@ -105,22 +105,22 @@ def test_missing_unreadable_and_mismatched_images(scene_dir):
     _expect("r_1.png is 8x16.*one size", scene_dir, "train")
     shutil.copy(scene_dir / "train" / "r_0.png", image)
     _expect("--factor=3", scene_dir, "train", factor=3)
-    assert datasets.load_blender(scene_dir, "train").images.shape == (3, 8, 8, 3)
+    assert blender_reader.load_blender(scene_dir, "train").images.shape == (3, 8, 8, 3)
 
 
 # --num_train_images.
 
 
 def test_evenly_spaced_closed_forms_and_properties():
-    np.testing.assert_array_equal(datasets.evenly_spaced(10, 4), [0, 3, 6, 9])
-    np.testing.assert_array_equal(datasets.evenly_spaced(10, 3), [0, 5, 9])  # 4.5: halves up.
-    np.testing.assert_array_equal(datasets.evenly_spaced(5, 5), np.arange(5))
-    np.testing.assert_array_equal(datasets.evenly_spaced(7, 1), [0])
+    np.testing.assert_array_equal(scene_files.evenly_spaced(10, 4), [0, 3, 6, 9])
+    np.testing.assert_array_equal(scene_files.evenly_spaced(10, 3), [0, 5, 9])  # 4.5: halves up.
+    np.testing.assert_array_equal(scene_files.evenly_spaced(5, 5), np.arange(5))
+    np.testing.assert_array_equal(scene_files.evenly_spaced(7, 1), [0])
     from fractions import Fraction
 
     for total in range(1, 30):
         for num in range(2, total + 1):
-            index = datasets.evenly_spaced(total, num).tolist()
+            index = scene_files.evenly_spaced(total, num).tolist()
             exact = [Fraction(i * (total - 1), num - 1) for i in range(num)]
             assert all(abs(j - x) <= Fraction(1, 2) for j, x in zip(index, exact, strict=True))
             assert len(set(index)) == num and index[0] == 0 and index[-1] == total - 1

@@ -11,8 +11,8 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
+from jaxnerf import blender_reader, datasets, deepvoxels_reader, scene, scene_files
 from jaxnerf import config as config_lib
-from jaxnerf import datasets, scene
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, DataError
 
@@ -38,9 +38,9 @@ def dv_dir(twins, tmp_path):
 
 def test_written_scene_reads_as_its_blender_twin(twins):
     dv_dir, blender_dir = twins
-    for split in datasets.SPLITS:
-        dv = datasets.load_deepvoxels(dv_dir, split)
-        blender = datasets.load_blender(blender_dir, split)
+    for split in scene_files.SPLITS:
+        dv = deepvoxels_reader.load_deepvoxels(dv_dir, split)
+        blender = blender_reader.load_blender(blender_dir, split)
         # Val and test keep every 8th view, as the NeRF code: 2 -> [0], 9 -> [0, 8].
         index = {"train": [0, 1, 2], "val": [0], "test": [0, 8]}[split]
         assert [os.path.basename(n) for n in dv.names] == [f"{i:06d}.png" for i in index]
@@ -60,12 +60,12 @@ def test_near_far_are_the_mean_camera_distance_minus_and_plus_one(twins, tmp_pat
     dv_dir = twins[0]
     # Every built-in camera is CAMERA_RADIUS from the origin.
     radius = scene.CAMERA_RADIUS
-    assert datasets.deepvoxels_bounds(dv_dir) == pytest.approx((radius - 1, radius + 1))
+    assert deepvoxels_reader.deepvoxels_bounds(dv_dir) == pytest.approx((radius - 1, radius + 1))
     assert config_lib.BOUNDS_FROM_DATA["deepvoxels"](str(dv_dir)) == pytest.approx(
         {"near": radius - 1, "far": radius + 1}
     )
-    for split in datasets.SPLITS:
-        bounds = datasets.load_deepvoxels(dv_dir, split).bounds
+    for split in scene_files.SPLITS:
+        bounds = deepvoxels_reader.load_deepvoxels(dv_dir, split).bounds
         np.testing.assert_allclose(bounds, [[radius - 1, radius + 1]] * len(bounds), rtol=1e-6)
     with pytest.raises(ConfigError, match="--dataset=deepvoxels needs --data_dir"):
         config_lib.BOUNDS_FROM_DATA["deepvoxels"]("")
@@ -96,7 +96,7 @@ def test_poses_become_opengl_camera_to_world(dv_dir, world_to_camera):
         for i in (0, 2):  # The other poses must then be world-to-camera too.
             path = dv_dir / "train" / "pose" / f"{i:06d}.txt"
             np.savetxt(path, np.linalg.inv(np.loadtxt(path)))
-    pose = datasets.load_deepvoxels(dv_dir, "train").camera_to_worlds[1]
+    pose = deepvoxels_reader.load_deepvoxels(dv_dir, "train").camera_to_worlds[1]
     # OpenGL: the camera looks down its -z axis, +y up.
     np.testing.assert_allclose(-pose[:3, 2], [0, 1, 0], atol=1e-6)
     np.testing.assert_allclose(pose[:3, 1], [0, 0, 1], atol=1e-6)
@@ -104,8 +104,8 @@ def test_poses_become_opengl_camera_to_world(dv_dir, world_to_camera):
 
 
 def test_focal_scales_with_the_image_size_and_factor(dv_dir):
-    full = datasets.load_deepvoxels(dv_dir, "train")
-    half = datasets.load_deepvoxels(dv_dir, "train", factor=2)
+    full = deepvoxels_reader.load_deepvoxels(dv_dir, "train")
+    half = deepvoxels_reader.load_deepvoxels(dv_dir, "train", factor=2)
     assert half.focal == pytest.approx(full.focal / 2, rel=1e-9)
     np.testing.assert_allclose(
         half.images, full.images.reshape(3, 4, 2, 4, 2, 3).mean(axis=(2, 4)), atol=1e-6
@@ -115,7 +115,8 @@ def test_focal_scales_with_the_image_size_and_factor(dv_dir):
     f = intrinsics.read_text().split()[0]
     lines = f"{2 * float(f)!r} 8. 8. 0.\n0. 0. 0.\n0.\n1.\n16 16\n"
     intrinsics.write_text(lines)
-    assert datasets.load_deepvoxels(dv_dir, "train").focal == pytest.approx(full.focal, rel=1e-9)
+    focal = deepvoxels_reader.load_deepvoxels(dv_dir, "train").focal
+    assert focal == pytest.approx(full.focal, rel=1e-9)
 
 
 def test_rgba_images_are_composited_and_not_mixed_with_rgb(dv_dir):
@@ -123,12 +124,12 @@ def test_rgba_images_are_composited_and_not_mixed_with_rgb(dv_dir):
     rgba = rng.integers(0, 256, (3, SIZE, SIZE, 4), dtype=np.uint8)
     iio.imwrite(dv_dir / "train" / "rgb" / "000001.png", rgba[1])
     with pytest.raises(DataError, match="000001.png is RGBA but .*000000.png is RGB"):
-        datasets.load_deepvoxels(dv_dir, "train")
+        deepvoxels_reader.load_deepvoxels(dv_dir, "train")
     for i in (0, 2):
         iio.imwrite(dv_dir / "train" / "rgb" / f"{i:06d}.png", rgba[i])
     unit = rgba / 255.0
     for white in (True, False):
-        split = datasets.load_deepvoxels(dv_dir, "train", white_background=white)
+        split = deepvoxels_reader.load_deepvoxels(dv_dir, "train", white_background=white)
         expected = unit[..., :3] * unit[..., 3:] + (1 - unit[..., 3:] if white else 0)
         np.testing.assert_allclose(split.images, expected, atol=1e-6)
         np.testing.assert_allclose(split.alpha, unit[..., 3], atol=1e-6)
@@ -140,7 +141,7 @@ def test_the_downloads_nested_layout_is_named(tmp_path, twins):
         (tmp_path / "synthetic_scenes" / split).mkdir(parents=True)
         shutil.copytree(twins[0] / split, tmp_path / "synthetic_scenes" / split / "cube")
     with pytest.raises(DataError, match=r"holds the scenes \['cube'\].*<root>/<split>/<scene>/"):
-        datasets.load_deepvoxels(tmp_path / "synthetic_scenes", "train")
+        deepvoxels_reader.load_deepvoxels(tmp_path / "synthetic_scenes", "train")
 
 
 def test_check_cli_takes_near_far_from_the_cameras(twins, tmp_path):

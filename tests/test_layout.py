@@ -13,7 +13,10 @@ APPS = {
     "experiments.benchmark", "experiments.sweep", "experiments.paper_table",
     "experiments.viewer_overhead",
 }
-FILE_READERS = {"jaxnerf.datasets", "jaxnerf.scene", "jaxnerf.checkpoints", "jaxnerf.runs"}
+FILE_READERS = {
+    "jaxnerf.datasets", "jaxnerf.scene_files", "jaxnerf.blender_reader", "jaxnerf.llff_reader",
+    "jaxnerf.deepvoxels_reader", "jaxnerf.scene", "jaxnerf.checkpoints", "jaxnerf.runs",
+}
 MAX_FUNCTION_LINES = 80
 
 

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnerf import camera_paths, datasets, evaluation, rays
+from jaxnerf import camera_paths, camera_poses, datasets, evaluation, llff_reader, rays
 from jaxnerf.errors import DataError
 
 from .test_evaluation import _check_against_pngs
@@ -48,8 +48,8 @@ def test_ndc_maps_a_known_point_to_its_closed_form():
 
 
 def test_fern_reader(fern_dir):
-    train = datasets.load_llff(fern_dir, "train", factor=8)
-    test = datasets.load_llff(fern_dir, "test", factor=8)
+    train = llff_reader.load_llff(fern_dir, "train", factor=8)
+    test = llff_reader.load_llff(fern_dir, "test", factor=8)
     assert train.images.shape == (17, 378, 504, 3) and test.images.shape == (3, 378, 504, 3)
     assert [n.rsplit("/", 1)[-1] for n in test.names] == [
         "image000.png",
@@ -62,7 +62,7 @@ def test_fern_reader(fern_dir):
     gram = rotations @ rotations.transpose(0, 2, 1)
     np.testing.assert_allclose(gram, np.broadcast_to(np.eye(3), gram.shape), atol=1e-5)
     np.testing.assert_allclose(np.linalg.det(rotations), 1.0, atol=1e-5)
-    np.testing.assert_allclose(datasets.average_pose(poses), np.eye(4), atol=1e-5)
+    np.testing.assert_allclose(camera_poses.average_pose(poses), np.eye(4), atol=1e-5)
     bounds = np.concatenate([train.bounds, test.bounds])
     assert bounds.min() == pytest.approx(1 / 0.75, rel=1e-5)
     # Forward-facing: every camera looks roughly down the average -z.
@@ -74,18 +74,18 @@ def test_fern_mismatched_count_and_bad_poses(fern_dir, tmp_path):
     shutil.copytree(fern_dir, scene)
     (scene / "images_8" / "image019.png").unlink()
     with pytest.raises(DataError, match="19 images but .* 20 poses"):
-        datasets.load_llff(scene, "train", factor=8)
+        llff_reader.load_llff(scene, "train", factor=8)
     poses = scene / "poses_bounds.npy"
     data = poses.read_bytes()
     poses.write_bytes(data[: len(data) // 2])
     with pytest.raises(DataError, match="poses_bounds.npy"):
-        datasets.load_llff(scene, "train", factor=8)
+        llff_reader.load_llff(scene, "train", factor=8)
     poses.write_bytes(data)
     with pytest.raises(DataError, match="images_4"):
-        datasets.load_llff(scene, "train", factor=4)
+        llff_reader.load_llff(scene, "train", factor=4)
     np.save(poses, np.zeros((20, 15)))
     with pytest.raises(DataError, match=r"shape \(20, 15\)"):
-        datasets.load_llff(scene, "train", factor=8)
+        llff_reader.load_llff(scene, "train", factor=8)
 
 
 def _assert_rotations(poses):
@@ -96,13 +96,13 @@ def _assert_rotations(poses):
 
 
 def test_spiral_path(fern_dir):
-    train = datasets.load_llff(fern_dir, "train", factor=8)
+    train = llff_reader.load_llff(fern_dir, "train", factor=8)
     poses = train.camera_to_worlds.astype(np.float64)
     path = camera_paths.spiral_path(poses, train.bounds, num_frames=30)
     assert path.shape == (30, 4, 4)
     _assert_rotations(path)
     # The spiral stays within the spread of the captured cameras, facing forward.
-    centre = datasets.average_pose(poses)[:3, 3]
+    centre = camera_poses.average_pose(poses)[:3, 3]
     spread = np.abs(poses[:, :3, 3] - centre).max(0)
     assert np.all(np.abs(path[:, :3, 3] - centre) <= spread + 1e-6)
     assert np.all(path[:, 2, 2] > 0.9)
@@ -110,7 +110,7 @@ def test_spiral_path(fern_dir):
 
 def test_orbit_path_has_constant_elevation_and_distance():
     poses = camera_paths.orbit_path(
-        np.stack([datasets.look_frame(np.array([3.0, 1, 2]), np.array([0, 0, 1.0]), [3, 1, 2])]),
+        camera_poses.look_frame(np.array([3.0, 1, 2]), np.array([0, 0, 1.0]), [3, 1, 2])[None],
         num_frames=12,
     )
     assert poses.shape == (12, 4, 4)
@@ -125,7 +125,9 @@ def test_orbit_path_has_constant_elevation_and_distance():
 
 
 def test_spherify_centres_cameras_on_unit_sphere(fern_dir):
-    splits = [datasets.load_llff(fern_dir, s, factor=8, spherify=True) for s in ("train", "test")]
+    splits = [
+        llff_reader.load_llff(fern_dir, s, factor=8, spherify=True) for s in ("train", "test")
+    ]
     poses = np.concatenate([s.camera_to_worlds for s in splits])
     radii = np.linalg.norm(poses[:, :3, 3], axis=-1)
     assert np.sqrt(np.mean(radii**2)) == pytest.approx(1.0, rel=1e-4)

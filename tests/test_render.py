@@ -9,7 +9,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from jaxnerf import datasets, model, render
+from jaxnerf import camera_poses, datasets, model, render, scene_files
 from jaxnerf.config import Config
 from jaxnerf.images import depth_colors, to_uint8
 
@@ -62,14 +62,14 @@ def _cameras_on_a_circle(radius, elevation_deg, count):
         position = radius * np.array(
             [np.cos(e) * np.cos(azimuth), np.cos(e) * np.sin(azimuth), np.sin(e)]
         )
-        poses.append(datasets.look_frame(position, up, position))
+        poses.append(camera_poses.look_frame(position, up, position))
     return np.stack(poses)
 
 
 @pytest.mark.parametrize("dataset, spherify", [("blender", False), ("llff", True)])
 def test_360_scenes_orbit_the_origin_at_the_cameras_distance_and_elevation(dataset, spherify):
     poses = _cameras_on_a_circle(radius=3.0, elevation_deg=25.0, count=7)
-    split = datasets.SceneSplit(
+    split = scene_files.SceneSplit(
         images=np.zeros((7, 2, 2, 3), np.float32), camera_to_worlds=poses.astype(np.float32),
         focal=2.0, names=tuple(map(str, range(7))), channels=3,
     )

@@ -25,7 +25,7 @@ import pytest
 from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
-from jaxnerf import datasets, scene
+from jaxnerf import blender_reader, camera_poses, deepvoxels_reader, llff_reader, scene, scene_files
 from jaxnerf.errors import DataError
 
 SIZE = 4  # Pixels per side of the fuzzed scenes' images.
@@ -78,7 +78,7 @@ def _edit_frame_matrix(scene_dir, fn, index=0):
 
 def _expect(match, *args, **kwargs):
     with pytest.raises(DataError, match=match) as info:
-        datasets.load_blender(*args, **kwargs)
+        blender_reader.load_blender(*args, **kwargs)
     assert "\n" not in str(info.value)
 
 
@@ -124,10 +124,10 @@ def test_poses_must_be_rigid_transforms(scene_dir, change, match):
 
 
 def test_three_by_four_poses_are_completed(scene_dir):
-    original = datasets.load_blender(scene_dir, "train").camera_to_worlds
+    original = blender_reader.load_blender(scene_dir, "train").camera_to_worlds
     _edit_frame_matrix(scene_dir, lambda m: m[:3])
     np.testing.assert_array_equal(
-        datasets.load_blender(scene_dir, "train").camera_to_worlds, original
+        blender_reader.load_blender(scene_dir, "train").camera_to_worlds, original
     )
 
 
@@ -189,7 +189,7 @@ def test_rgb_images_get_alpha_one_but_not_mixed_with_rgba(scene_dir):
     iio.imwrite(scene_dir / "train" / "r_1.png", rgb[1])
     _expect("r_1.png is RGB but .*r_0.png is RGBA", scene_dir, "train")
     iio.imwrite(scene_dir / "train" / "r_0.png", rgb[0])
-    split = datasets.load_blender(scene_dir, "train")
+    split = blender_reader.load_blender(scene_dir, "train")
     np.testing.assert_allclose(split.images, rgb / 255.0, atol=1e-6)
     assert split.channels == 3
 
@@ -199,7 +199,7 @@ def test_sixteen_bit_rgba_is_scaled_by_its_bit_depth(scene_dir):
     for index in range(2):
         rgba16 = rng.integers(0, 65536, (8, 8, 4), dtype=np.uint16)
         (scene_dir / "train" / f"r_{index}.png").write_bytes(png_bytes(rgba16))
-    split = datasets.load_blender(scene_dir, "train", white_background=False)
+    split = blender_reader.load_blender(scene_dir, "train", white_background=False)
     rgba = rgba16 / 65535.0
     # Pillow keeps the high byte of each 16-bit sample: off by at most 1/257 per value.
     np.testing.assert_allclose(split.images[1], rgba[..., :3] * rgba[..., 3:], atol=2 / 257)
@@ -208,13 +208,13 @@ def test_sixteen_bit_rgba_is_scaled_by_its_bit_depth(scene_dir):
 def test_pixels_to_unit_by_dtype():
     where = pathlib.Path("x.png")
     np.testing.assert_array_equal(
-        datasets.pixels_to_unit(np.array([0, 255], np.uint8), where), [0.0, 1.0]
+        scene_files.pixels_to_unit(np.array([0, 255], np.uint8), where), [0.0, 1.0]
     )
-    sixteen = datasets.pixels_to_unit(np.array([0, 257, 65535], np.uint16), where)
+    sixteen = scene_files.pixels_to_unit(np.array([0, 257, 65535], np.uint16), where)
     np.testing.assert_allclose(sixteen, [0.0, 1 / 255, 1.0], rtol=1e-6)
     for dtype in (np.int32, np.float32, bool):
         with pytest.raises(DataError, match="x.png holds"):
-            datasets.pixels_to_unit(np.zeros(2, dtype), where)
+            scene_files.pixels_to_unit(np.zeros(2, dtype), where)
 
 
 def test_truncated_and_garbled_images(scene_dir):
@@ -235,7 +235,7 @@ def test_palette_images_keep_their_transparency(scene_dir):
     palette = Image.fromarray(rgba).quantize(colors=16)  # RGBA quantizes to a tRNS palette.
     palette.save(scene_dir / "train" / "r_0.png")
     expected = np.asarray(palette.convert("RGBA")) / 255.0
-    split = datasets.load_blender(scene_dir, "train", white_background=False)
+    split = blender_reader.load_blender(scene_dir, "train", white_background=False)
     np.testing.assert_allclose(split.images[0], expected[..., :3] * expected[..., 3:], atol=1e-6)
 
 
@@ -265,7 +265,7 @@ def forward_poses(count):
     """[count, 4, 4] cameras near the origin, all looking roughly down -z."""
     return np.stack(
         [
-            datasets.look_frame(np.array([0.1 * i, 0.05, 1.0]), np.array([0, 1.0, 0]), [i, 0, 0])
+            camera_poses.look_frame(np.array([0.1 * i, 0.05, 1]), np.array([0, 1.0, 0]), [i, 0, 0])
             for i in range(count)
         ]
     )
@@ -296,7 +296,7 @@ def test_llff_rows_are_checked(tmp_path, change, match):
 
     _edit_rows(tmp_path, edit)
     with pytest.raises(DataError, match="poses_bounds.npy.*" + match):
-        datasets.load_llff(tmp_path, "train", factor=1)
+        llff_reader.load_llff(tmp_path, "train", factor=1)
 
 
 @pytest.mark.parametrize(
@@ -314,29 +314,29 @@ def test_llff_poses_bounds_type_and_shape(tmp_path, array, match):
     write_llff(tmp_path, forward_poses(3), np.random.default_rng(0))
     np.save(tmp_path / "poses_bounds.npy", array)
     with pytest.raises(DataError, match=match):
-        datasets.load_llff(tmp_path, "train", factor=1)
+        llff_reader.load_llff(tmp_path, "train", factor=1)
 
 
 def test_llff_images_must_match_the_capture_aspect(tmp_path):
     write_llff(tmp_path, forward_poses(3), np.random.default_rng(0), hwf=(2.0, 4.0, 5.0))
     with pytest.raises(DataError, match="4x4 but .* capture is 4x2: the aspect ratios differ"):
-        datasets.load_llff(tmp_path, "train", factor=1)
+        llff_reader.load_llff(tmp_path, "train", factor=1)
 
 
 def test_llff_data_dir_file_and_grayscale(tmp_path):
     (tmp_path / "f").write_text("x")
     with pytest.raises(DataError, match="is a file"):
-        datasets.load_llff(tmp_path / "f", "train")
+        llff_reader.load_llff(tmp_path / "f", "train")
     write_llff(tmp_path / "s", forward_poses(3), np.random.default_rng(0))
     iio.imwrite(tmp_path / "s" / "images" / "image001.png", np.zeros((SIZE, SIZE), np.uint8))
     with pytest.raises(DataError, match="image001.png is a grayscale image"):
-        datasets.load_llff(tmp_path / "s", "train", factor=1)
+        llff_reader.load_llff(tmp_path / "s", "train", factor=1)
 
 
 def _ring(height):
     """[4, 4, 4] cameras on a unit circle at `height`, each looking at the origin."""
     positions = [np.array([x, y, height]) for x, y in ((1, 0), (0, 1), (-1, 0), (0, -1))]
-    return np.stack([datasets.look_frame(p, np.array([0, 0, 1.0]), p) for p in positions])
+    return np.stack([camera_poses.look_frame(p, np.array([0, 0, 1.0]), p) for p in positions])
 
 
 def test_llff_recentring_and_spherify_need_spread_cameras(tmp_path):
@@ -344,12 +344,12 @@ def test_llff_recentring_and_spherify_need_spread_cameras(tmp_path):
     # offset from the centre (spherify's up axis undefined).
     write_llff(tmp_path / "ring", _ring(0.0), np.random.default_rng(0))
     with pytest.raises(DataError, match="ring/poses_bounds.npy have no mean viewing direction"):
-        datasets.load_llff(tmp_path / "ring", "train", factor=1)
+        llff_reader.load_llff(tmp_path / "ring", "train", factor=1)
     with pytest.raises(DataError, match="ring/poses_bounds.npy gave non-finite values"):
-        datasets.load_llff(tmp_path / "ring", "train", factor=1, spherify=True)
+        llff_reader.load_llff(tmp_path / "ring", "train", factor=1, spherify=True)
     write_llff(tmp_path / "dome", _ring(0.5), np.random.default_rng(0))
     radii = np.linalg.norm(
-        datasets.load_llff(tmp_path / "dome", "train", factor=1, spherify=True).camera_to_worlds[
+        llff_reader.load_llff(tmp_path / "dome", "train", factor=1, spherify=True).camera_to_worlds[
             :, :3, 3
         ],
         axis=-1,
@@ -357,13 +357,13 @@ def test_llff_recentring_and_spherify_need_spread_cameras(tmp_path):
     np.testing.assert_allclose(radii, 1.0, rtol=1e-5)  # The three train cameras, equally far out.
     parallel = np.stack(
         [
-            datasets.look_frame(np.array([0, 0, 1.0]), np.array([0, 1.0, 0]), [i, 0, 0])
+            camera_poses.look_frame(np.array([0, 0, 1.0]), np.array([0, 1.0, 0]), [i, 0, 0])
             for i in range(3)
         ]
     )
     write_llff(tmp_path / "parallel", parallel, np.random.default_rng(0))
     with pytest.raises(DataError, match="--spherify needs cameras looking in different"):
-        datasets.load_llff(tmp_path / "parallel", "train", factor=1, spherify=True)
+        llff_reader.load_llff(tmp_path / "parallel", "train", factor=1, spherify=True)
 
 
 # Property-based: random corruptions of tiny scenes.
@@ -548,7 +548,7 @@ def _assert_faithful_blender(split, root, written):
         assert np.isfinite(expected.astype(np.float32)).all()
         np.testing.assert_allclose(split.camera_to_worlds[index], expected, rtol=1e-6, atol=1e-6)
         rotation = expected[:3, :3]
-        assert np.abs(rotation.T @ rotation - np.eye(3)).max() <= datasets.ROTATION_TOLERANCE
+        assert np.abs(rotation.T @ rotation - np.eye(3)).max() <= scene_files.ROTATION_TOLERANCE
         assert np.linalg.det(rotation) > 0
         np.testing.assert_allclose(expected[3], [0, 0, 0, 1], atol=1e-3)
         record = written.get(pathlib.Path(split.names[index]).resolve())
@@ -575,7 +575,7 @@ def test_blender_reader_on_corrupted_scenes(mutations, seed):
         root = pathlib.Path(tmp) / "scene"
         written = _write_blender(root, mutations, np.random.default_rng(seed))
         try:
-            split = datasets.load_blender(root, "train")
+            split = blender_reader.load_blender(root, "train")
         except DataError as error:
             _assert_clear_error(error, root)
         else:
@@ -588,7 +588,7 @@ def test_blender_fuzz_base_scene_reads_faithfully(tmp_path):
     for mutations in [[], [("scale", 0, 1)], [("image", 1, "rgba16", 0.0)]]:
         root = tmp_path / str(len(list(tmp_path.iterdir())))
         written = _write_blender(root, mutations, np.random.default_rng(0))
-        _assert_faithful_blender(datasets.load_blender(root, "train"), root, written)
+        _assert_faithful_blender(blender_reader.load_blender(root, "train"), root, written)
 
 
 NUM_LLFF_IMAGES = 3
@@ -688,7 +688,7 @@ def _assert_faithful_llff(split, root, written):
     assert np.isfinite(rows).all()
     rotations = _llff_rotations(rows.astype(np.float64))
     gram = rotations.transpose(0, 2, 1) @ rotations
-    assert np.abs(gram - np.eye(3)).max() <= datasets.ROTATION_TOLERANCE
+    assert np.abs(gram - np.eye(3)).max() <= scene_files.ROTATION_TOLERANCE
     assert (np.linalg.det(rotations) > 0).all()
     assert (rows[:, [4, 9, 14]] > 0).all() and (0 < rows[:, 15]).all()
     assert (rows[:, 15] < rows[:, 16]).all()
@@ -719,7 +719,7 @@ def test_llff_reader_on_corrupted_scenes(mutations, seed, spherify):
         root = pathlib.Path(tmp) / "scene"
         written = _write_llff_fuzzed(root, mutations, np.random.default_rng(seed))
         try:
-            split = datasets.load_llff(root, "train", factor=1, spherify=spherify)
+            split = llff_reader.load_llff(root, "train", factor=1, spherify=spherify)
         except DataError as error:
             _assert_clear_error(error, root)
         else:
@@ -731,7 +731,7 @@ def test_llff_fuzz_base_scene_reads_faithfully(tmp_path):
     for mutations in [[], [("scale", 1, 1)], [("image", 2, "rgba8", 0.0)]]:
         root = tmp_path / str(len(list(tmp_path.iterdir())))
         written = _write_llff_fuzzed(root, mutations, np.random.default_rng(0))
-        _assert_faithful_llff(datasets.load_llff(root, "train", factor=1), root, written)
+        _assert_faithful_llff(llff_reader.load_llff(root, "train", factor=1), root, written)
 
 
 def test_wrong_dataset_flag_is_named(tmp_path, scene_dir):
@@ -742,7 +742,7 @@ def test_wrong_dataset_flag_is_named(tmp_path, scene_dir):
     with pytest.raises(
         DataError, match="poses_bounds.npy.*a Blender scene\\? Use --dataset=blender"
     ):
-        datasets.load_llff(scene_dir, "train")
+        llff_reader.load_llff(scene_dir, "train")
 
 
 # DeepVoxels.
@@ -782,7 +782,7 @@ def write_deepvoxels(root, rng, folders=("train", "validation", "test")):
 
 def _expect_dv(match, root, split="train", **kwargs):
     with pytest.raises(DataError, match=match) as info:
-        datasets.load_deepvoxels(root, split, **kwargs)
+        deepvoxels_reader.load_deepvoxels(root, split, **kwargs)
     assert "\n" not in str(info.value) and str(root) in str(info.value)
 
 
@@ -830,7 +830,7 @@ def test_deepvoxels_intrinsics_file_itself(tmp_path):
     # Val and test read train's intrinsics (as the NeRF code): their own are not needed.
     write_deepvoxels(tmp_path / "b", np.random.default_rng(0))
     (tmp_path / "b" / "test" / "intrinsics.txt").unlink()
-    assert len(datasets.load_deepvoxels(tmp_path / "b", "test").names) == 1
+    assert len(deepvoxels_reader.load_deepvoxels(tmp_path / "b", "test").names) == 1
 
 
 @pytest.mark.parametrize(
@@ -967,7 +967,7 @@ def _assert_faithful_deepvoxels(split, root, written):
     assert all(abs(v) < np.finfo(np.float32).max for n in numbers for v in n)
     (focal, cx, cy), (height, width) = numbers[0][:3], numbers[4]
     assert focal > 0 and height > 0 and width > 0
-    tolerance = datasets.PRINCIPAL_POINT_TOLERANCE
+    tolerance = deepvoxels_reader.PRINCIPAL_POINT_TOLERANCE
     assert abs(cx - width / 2) <= tolerance * width and abs(cy - height / 2) <= tolerance * height
     assert split.focal == pytest.approx(focal * split.height / height, rel=1e-6)
     inverse = len(lines) > 5 and lines[5].strip() == "1"
@@ -979,7 +979,7 @@ def _assert_faithful_deepvoxels(split, root, written):
         matrix = np.array(pose_file.read_text().split(), dtype=np.float64).reshape(4, 4)
         assert np.isfinite(matrix.astype(np.float32)).all()
         rotation = matrix[:3, :3]
-        assert np.abs(rotation.T @ rotation - np.eye(3)).max() <= datasets.ROTATION_TOLERANCE
+        assert np.abs(rotation.T @ rotation - np.eye(3)).max() <= scene_files.ROTATION_TOLERANCE
         assert np.linalg.det(rotation) > 0
         matrix[3] = [0, 0, 0, 1]
         expected = (np.linalg.inv(matrix) if inverse else matrix) @ np.diag([1, -1, -1, 1.0])
@@ -1004,7 +1004,7 @@ def test_deepvoxels_reader_on_corrupted_scenes(mutations, seed):
         for mutation in mutations:
             _mutate_deepvoxels(root, mutation, rng, written)
         try:
-            split = datasets.load_deepvoxels(root, "train")
+            split = deepvoxels_reader.load_deepvoxels(root, "train")
         except DataError as error:
             _assert_clear_error(error, root)
         else:
@@ -1021,6 +1021,6 @@ def test_deepvoxels_fuzz_base_scene_reads_faithfully(tmp_path):
             _mutate_deepvoxels(root, mutation, rng, written)
         if mutations and mutations[0][0] == "image":  # RGBA beside RGB is refused ...
             with pytest.raises(DataError, match="is RGBA but"):
-                datasets.load_deepvoxels(root, "train")
+                deepvoxels_reader.load_deepvoxels(root, "train")
             _mutate_deepvoxels(root, ("image", 0, "rgba16", None), rng, written)  # ... not so.
-        _assert_faithful_deepvoxels(datasets.load_deepvoxels(root, "train"), root, written)
+        _assert_faithful_deepvoxels(deepvoxels_reader.load_deepvoxels(root, "train"), root, written)

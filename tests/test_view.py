@@ -18,7 +18,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from jaxnerf import datasets, model, viewer_camera
+from jaxnerf import camera_poses, datasets, model, viewer_camera
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 from jaxnerf.images import depth_colors, to_uint8
@@ -71,7 +71,7 @@ def test_quaternions_and_axes_follow_viser():
         back = viewer_camera.quaternion_from_rotation(rotation)
         assert np.allclose(back, wxyz, atol=1e-9) or np.allclose(back, -wxyz, atol=1e-9)
     # A camera at (3, -2, 1.5) looking at the origin, z up (our axes: it looks down -z).
-    pose = datasets.look_frame(np.array([3.0, -2.0, 1.5]), np.array([0.0, 0.0, 1.0]),
+    pose = camera_poses.look_frame(np.array([3.0, -2.0, 1.5]), np.array([0.0, 0.0, 1.0]),
                                np.array([3.0, -2.0, 1.5]))  # fmt: skip
     camera = viewer_camera.view_camera(pose, fov=0.7, aspect=1.5)
     np.testing.assert_allclose(_viser_pose(camera), pose, atol=1e-12)
@@ -412,7 +412,7 @@ def test_write_the_readme_screenshot(browser):
         up = viewer_camera.scene_up(live.split.camera_to_worlds)
         turn = tf.SO3.exp(up * np.deg2rad(12.0)).as_matrix()
         position = 1.3 * turn @ pose[:3, 3].astype(np.float64)
-        aside = datasets.look_frame(position, up, position)
+        aside = camera_poses.look_frame(position, up, position)
         camera = viewer_camera.view_camera(aside, frame.camera.fov, frame.camera.aspect)
         live.move_camera(live.server.get_clients()[client], camera)
         live.wait_for_frame(_at_camera(aside, full=True), timeout=300)

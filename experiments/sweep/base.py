@@ -55,7 +55,7 @@ def scene_problem(data_dir: pathlib.Path, datasets: set[str]) -> str | None:
     """Why `data_dir` is no scene of the given dataset formats (None: it looks like one).
 
     Only a quick look, so a wrong folder is caught before the first run and not in each
-    run's log; the readers in jaxnerf.datasets check everything else.
+    run's log; the readers (jaxnerf/*_reader.py) check everything else.
     """
     if not data_dir.is_dir():
         return "no such folder"

@@ -215,15 +215,15 @@ def _run_config(
 
 
 def _load_readers(datasets: set[str]) -> bool:
-    """Imports the readers, which fill config_lib.BOUNDS_FROM_DATA, when a run's dataset
-    format may take its --near/--far from the data (DeepVoxels); whether it did.
+    """Imports the DeepVoxels reader, which fills config_lib.BOUNDS_FROM_DATA, when a
+    run's dataset format may take its --near/--far from the data; whether it did.
 
-    Blender and LLFF scenes never do, and the import (jax with it) would add seconds to
-    every start of the sweep.
+    Blender and LLFF scenes never do, and the import (imageio with it) would add time
+    to every start of the sweep.
     """
     if datasets <= {"blender", "llff"}:
         return False
-    importlib.import_module("jaxnerf.datasets")
+    importlib.import_module("jaxnerf.deepvoxels_reader")
     return True
 
 
