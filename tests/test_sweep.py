@@ -319,8 +319,10 @@ def test_presets_are_valid_sweeps(preset, tmp_path, monkeypatch):
         eval_max_images=int(values.get("eval_max_images", ["0"])[0]),
     )
     assert plan.runs and plan.scenes == tuple(scenes) and not plan.skipped_scenes
-    if dataset == "deepvoxels":  # The bounds jaxnerf.train would take from the cameras.
-        assert {(run.config.near, run.config.far) for run in plan.runs} == {(3.0, 5.0)}
+    if dataset == "deepvoxels":  # The preset's bounds, else those taken from the cameras.
+        given = dict(item.split("=", 1) for item in values.get("set", []))
+        bounds = (float(given.get("near", 3.0)), float(given.get("far", 5.0)))
+        assert {(run.config.near, run.config.far) for run in plan.runs} == {bounds}
     assert values["sweep_dir"][0].startswith("runs/")  # Ignored by git.
 
 
