@@ -344,8 +344,10 @@ def find_runs(sweep_dirs: Sequence[str], runs: Sequence[str]) -> list[RunRecord]
             raise ConfigError(f"--sweep_dir={text}: no run folders (with a config.json) in it.")
         paths += inside
     paths += [pathlib.Path(text).expanduser() for text in runs]
-    unique = list(dict.fromkeys(p.resolve() for p in paths))
-    return [read_run(path) for path in unique]
+    unique: dict[pathlib.Path, pathlib.Path] = {}
+    for path in paths:  # Each run once, named as the flags name it (the report shows it).
+        unique.setdefault(path.resolve(), path)
+    return [read_run(path) for path in unique.values()]
 
 
 def _setting(config: dict[str, Any]) -> dict[str, Any]:
