@@ -21,6 +21,7 @@ from jaxnerf.scene_files import (
     SceneSplit,
     check_like_first,
     check_pose,
+    composite_on_background,
     downsample,
     error_reason,
     fits_float32,
@@ -150,7 +151,7 @@ def load_blender(
 
     rgba = np.stack(images)
     alpha = rgba[..., 3:]
-    rgb = rgba[..., :3] * alpha + (1.0 - alpha if white_background else 0.0)
+    rgb = composite_on_background(rgba, white_background)
     height, width = rgb.shape[1:3]
     if height % factor or width % factor:
         raise DataError(

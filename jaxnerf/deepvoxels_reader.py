@@ -22,6 +22,7 @@ from jaxnerf.scene_files import (
     SceneSplit,
     check_like_first,
     check_pose,
+    composite_on_background,
     downsample,
     error_reason,
     fits_float32,
@@ -335,7 +336,7 @@ def load_deepvoxels(
     if not fits_float32(focal):
         raise DataError(f"{root / 'train' / 'intrinsics.txt'}: focal {focal:g} is too large.")
     alpha = rgba[..., 3:]
-    rgb = rgba[..., :3] * alpha + (1.0 - alpha if white_background else 0.0)
+    rgb = composite_on_background(rgba, white_background)
     return SceneSplit(
         downsample(rgb, factor).astype(np.float32),
         poses[index],

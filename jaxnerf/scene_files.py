@@ -76,6 +76,12 @@ def downsample(images: np.ndarray, factor: int) -> np.ndarray:
     return images.reshape(n, h // factor, factor, w // factor, factor, c).mean(axis=(2, 4))
 
 
+def composite_on_background(rgba: np.ndarray, white_background: bool) -> np.ndarray:
+    """[..., 4] RGBA in [0, 1] -> [..., 3] RGB over white (else black)."""
+    alpha = rgba[..., 3:]
+    return rgba[..., :3] * alpha + (1.0 - alpha if white_background else 0.0)
+
+
 def evenly_spaced(total: int, num: int) -> np.ndarray:
     """Positions of num of total items spread evenly: round(linspace(0, total - 1, num)).
 
