@@ -168,7 +168,9 @@ def summarize(config: Config, splits: dict[str, scene_files.SceneSplit]) -> str:
             f"occupancy grid: {config.grid_resolution}^3 cells over {corners[0]} to "
             f"{corners[1]} ({frame} coordinates, --grid_box)."
         )
-        if not config.use_ndc:
+        if config.use_ndc:
+            warnings.extend(datasets.grid_box_warnings(splits["train"], config))
+        else:
             warnings.extend(grid_lib.box_warnings(config.grid_bounds, all_poses))
     lines.extend(f"warning: {w}" for w in warnings)
     return "\n".join(lines)

@@ -59,6 +59,32 @@ _NOT_COMPILED = (SAFE_TO_CHANGE_ON_RESUME - {"max_steps", "group_rays"}) | {
 }
 
 
+# Fields only the train step reads: how it draws, schedules and budgets. Rendering and
+# initialisation (for_rendering) leave them out of their static configs, so runs that
+# differ only in these share compiled programs.
+_TRAIN_STEP_ONLY = (
+    "batch_size",
+    "max_steps",
+    "lr_init",
+    "lr_final",
+    "lr_warmup_steps",
+    "lr_warmup_mult",
+    "lr_schedule",
+    "lr_decay_steps",
+    "adam_eps",
+    "seed",
+    "density_noise",
+    "grid_update_every",
+    "grid_update_cells",
+    "grid_warmup_steps",
+    "grid_decay",
+    "samples_per_ray",
+    "cull_samples_per_ray",
+    "max_samples_per_ray",
+    "compaction",
+)
+
+
 # The values of --lr_schedule and --matmul_precision.
 LR_SCHEDULES = ("log_linear", "exponential_original")
 MATMUL_PRECISIONS = ("default", "float32", "tensorfloat32", "bfloat16")
@@ -66,6 +92,49 @@ MATMUL_PRECISIONS = ("default", "float32", "tensorfloat32", "bfloat16")
 
 def _field(default: Any, help_text: str) -> Any:
     return dataclasses.field(default=default, metadata={"help": help_text})
+
+
+# Fields validate() requires to be > 0, and >= 0.
+_POSITIVE_FIELDS = (
+    "batch_size",
+    "num_coarse_samples",
+    "net_depth",
+    "net_width",
+    "net_width_viewdirs",
+    "max_steps",
+    "print_every",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "factor",
+    "max_nonfinite_steps",
+    "blank_patience",
+    "grid_resolution",
+    "grid_update_every",
+    "march_steps",
+    "samples_per_ray",
+)
+
+_NON_NEGATIVE_FIELDS = (
+    "num_fine_samples",
+    "num_freqs_xyz",
+    "num_freqs_dir",
+    "net_depth_viewdirs",
+    "lr_warmup_steps",
+    "eval_max_images",
+    "chunk",
+    "group_rays",
+    "seed",
+    "llff_hold",
+    "precrop_steps",
+    "blank_check_steps",
+    "blank_restarts",
+    "grid_update_cells",
+    "grid_warmup_steps",
+    "cull_samples_per_ray",
+    "max_samples_per_ray",
+    "num_train_images",
+    "skip_layer",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,8 +192,10 @@ class Config:
     grid_box: str = _field(
         "",
         "Occupancy grid box: 'x0,y0,z0,x1,y1,z1', or r for [-r, r]^3. Empty: [-1.5, 1.5]^3 "
-        "for Blender scenes, the cube [-1, 1]^3 for LLFF (the NDC cube with NDC rays) and "
-        "DeepVoxels (around the unit ball its near/far rule assumes).",
+        "for Blender scenes; with NDC rays (LLFF) [-1.5, 1.5]^2 x [-1, 1], the NDC depth "
+        "range and room for the rays of cameras beside the reference one, which leave "
+        "the NDC cube's sides; the cube [-1, 1]^3 for spherified LLFF and DeepVoxels "
+        "(around the unit ball their near/far rules assume).",
     )
     grid_update_every: int = _field(16, "Training steps between occupancy grid updates.")
     grid_update_cells: int = _field(
@@ -156,6 +227,13 @@ class Config:
         "this many kept steps per ray of the batch on average, and drop the steps behind "
         "which less than 1e-4 of the light gets through before the training pass "
         "(0: no such pass). Rays whose steps do not fit this budget sit the step out.",
+    )
+    max_samples_per_ray: int = _field(
+        0,
+        "Occupancy sampler, training: a ray with more kept steps than this keeps every s-th "
+        "of them (s = ceil(kept / this), from a random first one), each standing for s "
+        "steps, so that rays through a still foggy grid fit the budget at a coarser "
+        "quadrature (0: never thinned). Rendering always takes every step.",
     )
     compaction: str = _field(
         "packed",
@@ -283,50 +361,12 @@ class Config:
 
     def validate(self) -> Config:
         """Raises ConfigError naming the flag when a value is out of range."""
-        positive = [
-            "batch_size",
-            "num_coarse_samples",
-            "net_depth",
-            "net_width",
-            "net_width_viewdirs",
-            "max_steps",
-            "print_every",
-            "checkpoint_every",
-            "keep_checkpoints",
-            "factor",
-            "max_nonfinite_steps",
-            "blank_patience",
-            "grid_resolution",
-            "grid_update_every",
-            "march_steps",
-            "samples_per_ray",
-        ]
-        for name in positive:
+        for name in _POSITIVE_FIELDS:
             if getattr(self, name) <= 0:
                 raise ConfigError(
                     f"--{name} must be a positive integer, got {getattr(self, name)}."
                 )
-        non_negative = [
-            "num_fine_samples",
-            "num_freqs_xyz",
-            "num_freqs_dir",
-            "net_depth_viewdirs",
-            "lr_warmup_steps",
-            "eval_max_images",
-            "chunk",
-            "group_rays",
-            "seed",
-            "llff_hold",
-            "precrop_steps",
-            "blank_check_steps",
-            "blank_restarts",
-            "grid_update_cells",
-            "grid_warmup_steps",
-            "cull_samples_per_ray",
-            "num_train_images",
-            "skip_layer",
-        ]
-        for name in non_negative:
+        for name in _NON_NEGATIVE_FIELDS:
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name} must be >= 0, got {getattr(self, name)}.")
         if self.dataset not in ("blender", "llff", "deepvoxels"):
@@ -415,6 +455,9 @@ class Config:
         """The occupancy grid's box as ((x0, y0, z0), (x1, y1, z1)), from --grid_box."""
         text = self.grid_box.strip()
         if not text:
+            if self.use_ndc:
+                # Rays of the other cameras cross NDC x, y up to about +-1.45 (fern).
+                return (-1.5, -1.5, -1.0), (1.5, 1.5, 1.0)
             # DeepVoxels' near/far rule (camera distance -/+ 1) assumes the unit ball.
             r = 1.5 if self.dataset == "blender" else 1.0
             return (-r, -r, -r), (r, r, r)
@@ -471,6 +514,14 @@ class Config:
         """
         defaults = {f.name: f.default for f in dataclasses.fields(self) if f.name in _NOT_COMPILED}
         return dataclasses.replace(self, **defaults)
+
+    def for_rendering(self) -> Config:
+        """for_compile() with the fields only the train step reads at their defaults:
+        the static config of rendering (and, seed put back, of initialisation)."""
+        defaults = {
+            f.name: f.default for f in dataclasses.fields(self) if f.name in _TRAIN_STEP_ONLY
+        }
+        return dataclasses.replace(self.for_compile(), **defaults)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)

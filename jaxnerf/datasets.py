@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from jaxnerf import grid as grid_lib
 from jaxnerf import rays as rays_lib
 from jaxnerf.blender_reader import count_blender, load_blender
 from jaxnerf.config import Config
@@ -98,6 +99,22 @@ def split_rays(split: SceneSplit, config: Config) -> tuple[rays_lib.Rays, np.nda
     rays = jax.jit(jax.vmap(one))(split.camera_to_worlds)
     rays = jax.tree.map(lambda x: np.asarray(x).reshape(-1, 3), rays)
     return rays, split_pixels(split, config)
+
+
+def grid_box_warnings(split: SceneSplit, config: Config, every: int = 97) -> list[str]:
+    """What looks wrong about the occupancy grid's box for a split's cameras.
+
+    World rays: cameras inside the box, or none looking at it (grid.box_warnings).
+    NDC rays: rays leaving the box between near and far, checked on every
+    `every`-th ray of the split (grid.ndc_box_warnings).
+    """
+    if not config.use_ndc:
+        return grid_lib.box_warnings(config.grid_bounds, split.camera_to_worlds)
+    rays, _ = split_rays(split, config)
+    origins, directions = rays.origins[::every], rays.directions[::every]
+    return grid_lib.ndc_box_warnings(
+        config.grid_bounds, origins, directions, config.near, config.far
+    )
 
 
 def split_pixels(split: SceneSplit, config: Config) -> np.ndarray:

@@ -173,6 +173,42 @@ def ray_box_interval(
     return t_enter, t_exit
 
 
+def fraction_leaving_box(origins, directions, near: float, far: float, box: Box) -> float:
+    """The fraction of rays whose segment from near to far does not stay in the box.
+
+    origins, directions: [num_rays, 3] (numpy); the box is convex, so a segment stays
+    inside when both of its ends do.
+    """
+    import numpy as np
+
+    lo, hi = np.asarray(box[0]), np.asarray(box[1])
+    inside = np.ones(len(origins), bool)
+    for t in (near, far):
+        ends = np.asarray(origins) + t * np.asarray(directions)
+        inside &= np.all((ends >= lo - 1e-6) & (ends <= hi + 1e-6), axis=-1)
+    return float(1.0 - np.mean(inside)) if len(origins) else 0.0
+
+
+def ndc_box_warnings(box: Box, origins, directions, near: float, far: float) -> list[str]:
+    """What looks wrong about a grid box for NDC rays: some that leave it.
+
+    In NDC every ray should stay inside the box from near to far; the parts outside get
+    no sample, so those pixels render as background.
+    origins, directions: [num_rays, 3] NDC rays (numpy), e.g. a subsample of the
+    training rays.
+    """
+    leaving = fraction_leaving_box(origins, directions, near, far, box)
+    if leaving <= 0.001:
+        return []
+    box_text = f"[{', '.join(f'{v:g}' for v in box[0])}] to [{', '.join(f'{v:g}' for v in box[1])}]"
+    return [
+        f"{leaving:.1%} of the training rays leave the occupancy grid's box {box_text} "
+        "(--grid_box, NDC coordinates) between near and far: their pixels get no "
+        "samples there. Widen the box's x and y range, e.g. "
+        "--grid_box=-2,-2,-1,2,2,1."
+    ]
+
+
 def box_warnings(box: Box, camera_to_worlds) -> list[str]:
     """What looks wrong about a grid box for a set of (non-NDC) cameras.
 

@@ -10,6 +10,8 @@ that budget, whatever the scene.
 
 - train_pass: one pass over a batch with a budget of samples_per_ray per ray on
   average; rays whose steps do not fit sit the step out (their `fits` is False).
+  With max_samples_per_ray, rays with more kept steps are thinned first
+  (sampling.thin_kept_steps), a coarser quadrature of the same chord.
 - render_rounds: rendering in rounds of a fixed budget inside a lax.while_loop; each
   round evaluates the next `window` kept steps of the rays still open, and a ray
   closes once its transmittance falls below EARLY_STOP_TRANSMITTANCE.
@@ -160,15 +162,19 @@ def train_pass(
     density_noise: jnp.ndarray | None = None,
     background: jnp.ndarray | None = None,
     density_field: DensityField | None = None,
+    phase: jnp.ndarray | None = None,
 ) -> MarchedRender:
     """The training forward pass of the occupancy sampler over rays [batch].
 
     The kept steps go into batch * samples_per_ray slots (config.compaction:
     'packed', one budget for the batch; 'per_ray', samples_per_ray slots per ray).
+    With config.max_samples_per_ray, a ray with more kept steps than that is thinned
+    to every s-th of them first (sampling.thin_kept_steps), each then s steps long.
     density_noise: [batch * samples_per_ray] noise on the raw density per slot, or None.
     background: [batch, 3] colour behind each ray, or None (config.white_background).
     density_field: the network's density alone, for the culling pass of
       config.cull_samples_per_ray.
+    phase: [batch] uniform draws for the thinning, or None (the middle of each stride).
     """
     batch = rays.origins.shape[0]
     marched = march(rays, occupied, config, jitter)
@@ -181,6 +187,10 @@ def train_pass(
             density_field, marched, batch * config.cull_samples_per_ray
         )
         marched = marched._replace(keep=keep)
+    stride = None
+    if config.max_samples_per_ray > 0:
+        keep, stride = sampling.thin_kept_steps(marched.keep, config.max_samples_per_ray, phase)
+        marched = marched._replace(keep=keep)
     if config.compaction == "packed":
         pack = sampling.pack_samples(marched.keep, batch * config.samples_per_ray)
     else:
@@ -188,8 +198,11 @@ def train_pass(
     t = _packed_t(marched.t_vals, pack.ray_index, pack.step_index)
     rgb, raw_density = field(pack.ray_index, t)
     density = rendering.density_from_raw(raw_density, density_noise)
+    step_length = marched.step_length
+    if stride is not None:
+        step_length = step_length * stride[jnp.minimum(pack.ray_index, batch - 1)]
     composite = rendering.composite_packed(
-        rgb, density, t, marched.step_length, pack.ray_index, pack.valid, batch
+        rgb, density, t, step_length, pack.ray_index, pack.valid, batch
     )
     num_samples = jax.ops.segment_sum(
         pack.valid.astype(jnp.int32), pack.ray_index, batch + 1, indices_are_sorted=True

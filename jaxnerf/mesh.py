@@ -68,7 +68,7 @@ def export_mesh(
 ) -> surfaces.Mesh:
     """Grid, marching cubes, colours and files of one run's network; prints progress."""
     network = surface_network(params)
-    compile_config = config.for_compile()
+    compile_config = config.for_rendering()
     density_at = jax.jit(model.density_at, static_argnames=("config",))
     density_fn = functools.partial(density_at, network, config=compile_config)
     start = time.perf_counter()

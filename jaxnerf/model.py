@@ -202,7 +202,7 @@ def init_params(key: jax.Array, config: Config) -> Params:
     Returns: {"coarse": ..., "fine": ...} (no "fine" when num_fine_samples is 0);
       {"field": ...} with the occupancy sampler.
     """
-    return _init_params(key, config.for_compile())
+    return _init_params(key, config.for_rendering())
 
 
 # One program instead of the dozens of one-operation programs Flax's init compiles
@@ -472,7 +472,7 @@ def render_chunk(
     """Renders one chunk of rays, jitted (render_image calls it chunk after chunk).
 
     rays: Rays [chunk, 3] each (split along rays over `mesh` when given, chunk a
-      multiple of its size). config: a for_compile() config (static).
+      multiple of its size). config: a for_rendering() config (static).
     occupied: the grid's occupancy [res, res, res] bool, for the occupancy sampler.
     Returns: (rgb [chunk, 3], depth, disparity, acc [chunk]) of the final pass, and
       with the occupancy sampler also the network evaluations per ray [chunk] int32;
@@ -604,7 +604,7 @@ def render_image(
     if padding:
         flat = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], padding, 0)]), flat)
     outputs = []
-    compile_config = config.for_compile()
+    compile_config = config.for_rendering()
     if mesh is not None:
         devices.check_divides("chunk", chunk, mesh)
         params = devices.replicate(params, mesh)

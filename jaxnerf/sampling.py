@@ -125,6 +125,31 @@ def march_distances(
     return t_start[:, None] + steps * step_t[:, None]
 
 
+def thin_kept_steps(
+    keep: jnp.ndarray, max_per_ray: int, phase: jnp.ndarray | None
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Keeps every s-th kept step of rays with more than max_per_ray of them.
+
+    A ray with n kept steps gets the stride s = ceil(n / max_per_ray) and keeps the
+    steps whose rank among its kept steps is phase * s (mod s), so at most
+    max_per_ray remain. Each kept step then stands for s of them: over a uniform
+    phase the expected number kept is n / s, so s steps' length per sample is the
+    stratified estimate of the ray's optical depth through its occupied cells.
+
+    keep: [num_rays, num_steps] bool.
+    phase: [num_rays] uniform draws in [0, 1) (training), or None: 0.5.
+    Returns: keep [num_rays, num_steps] bool (a subset of keep), and the stride
+      [num_rays] int32 (1 for rays not thinned).
+    """
+    count = jnp.sum(keep, axis=-1, dtype=jnp.int32)
+    stride = jnp.maximum(1, (count + max_per_ray - 1) // max_per_ray)
+    draw = 0.5 if phase is None else phase
+    offset = jnp.minimum(jnp.floor(draw * stride).astype(jnp.int32), stride - 1)
+    rank = jnp.cumsum(keep, axis=-1, dtype=jnp.int32) - 1
+    chosen = keep & (rank % stride[:, None] == offset[:, None])
+    return chosen, stride
+
+
 class PackedSamples(NamedTuple):
     """Samples of a batch of rays packed into a fixed budget, ray after ray.
 

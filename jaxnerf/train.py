@@ -40,6 +40,7 @@ from absl import app, flags
 
 from jaxnerf import (
     checkpoints,
+    datasets,
     devices,
     guards,
     ray_store,
@@ -50,7 +51,6 @@ from jaxnerf import (
     viewer,
 )
 from jaxnerf import config as config_lib
-from jaxnerf import grid as grid_lib
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, TrainingError, run_main
 from jaxnerf.evaluation import evaluate_run
@@ -370,8 +370,8 @@ def _train(config: Config, until_step: int | None, stop: _StopRequest) -> traini
         f"{split.height} ({layout.num_rays} rays) from {config.data_dir} on "
         f"{devices.describe(mesh)}, {config.batch_size // mesh.size} rays per device and step"
     )
-    if config.sampler == "occupancy" and not config.use_ndc:
-        for warning in grid_lib.box_warnings(config.grid_bounds, split.camera_to_worlds):
+    if config.sampler == "occupancy":
+        for warning in datasets.grid_box_warnings(split, config):
             print(f"Warning: {warning}")
     central_rays = None
     if config.precrop_steps > 0:

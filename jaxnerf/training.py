@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any
 
@@ -65,7 +66,8 @@ def make_optimizer(config: Config) -> optax.GradientTransformation:
 
 def init_state(config: Config) -> TrainState:
     """The state at step 0: parameters drawn from the seed, fresh Adam moments."""
-    return _init_state(config.for_compile())
+    # The optimizer's initial state does not depend on its schedule or step size.
+    return _init_state(dataclasses.replace(config.for_rendering(), seed=config.seed))
 
 
 # One program, rather than the dozens of one-operation programs that running Flax's
@@ -206,10 +208,13 @@ def _occupancy_group_loss(
     if config.density_noise > 0:
         slots = rays.origins.shape[0] * config.samples_per_ray
         noise = config.density_noise * jax.random.normal(key, (slots,))
+    phase = None
+    if config.max_samples_per_ray > 0:
+        phase = jax.random.uniform(jax.random.fold_in(key, 1), (rays.origins.shape[0],))
     field = model.packed_field(params["field"], rays, config)
     density = model.packed_density(params["field"], rays, config)
     result = marching.train_pass(
-        field, rays, occupied, config, jitter, noise, background, density_field=density
+        field, rays, occupied, config, jitter, noise, background, density, phase
     )
     fits = result.fits
     squared_error = jnp.sum(jnp.where(fits[:, None], (result.rgb - pixels) ** 2, 0.0))

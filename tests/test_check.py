@@ -128,11 +128,17 @@ def test_missing_data_dir_is_a_config_error():
 def test_ndc_near_far_default_to_0_and_1_and_check_prints_the_values_used(fern_dir, tmp_path):
     scene = [f"--data_dir={fern_dir}", "--dataset=llff", "--factor=8"]
     # No --near/--far: NDC uses 0 and 1, not the Blender defaults 2 and 6.
-    default = _run_check(*scene, cwd=tmp_path)
+    default = _run_check(*scene, "--sampler=occupancy", cwd=tmp_path)
     assert default.returncode == 0, default.stderr
     assert "rays in NDC: samples from near 0 to far 1 " in default.stdout
-    given = _run_check(*scene, "--near=0.1", cwd=tmp_path)
+    # The default NDC grid box holds every ray from near to far; the NDC cube does not:
+    # the rays of cameras beside the reference one leave it through its sides.
+    assert "leave the occupancy grid's box" not in default.stdout, default.stdout
+    given = _run_check(*scene, "--near=0.1", "--sampler=occupancy", "--grid_box=1", cwd=tmp_path)
     assert "rays in NDC: samples from near 0.1 to far 1 " in given.stdout, given.stdout
+    leaving = re.search(r"warning: ([\d.]+)% of the training rays leave the occupancy grid's box "
+                        r"\[-1, -1, -1\] to \[1, 1, 1\]", given.stdout)  # fmt: skip
+    assert leaving and 0.1 < float(leaving.group(1)) < 50, given.stdout
     # Past NDC's infinity: refused, saying why.
     beyond = _run_check(*scene, "--near=2", "--far=6", cwd=tmp_path)
     assert beyond.returncode == 2 and "Traceback" not in beyond.stderr

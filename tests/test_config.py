@@ -61,3 +61,40 @@ def test_json_round_trip(tmp_path):
     (tmp_path / "bad.json").write_text('{"net_width": 3, "colour": 1}')
     with pytest.raises(ConfigError, match="colour"):
         Config.load(tmp_path / "bad.json")
+
+
+@pytest.mark.parametrize("sampler", ["hierarchical", "occupancy"])
+def test_rendering_reads_none_of_the_train_step_only_fields(tiny_config, sampler):
+    # for_rendering() resets them so that runs differing only in them share compiled
+    # render and init programs: rendering with every one of them changed, through the
+    # full static config, must give the same image.
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxnerf import model
+    from jaxnerf.rays import Rays, unit_vectors
+
+    base = dataclasses.replace(
+        tiny_config, sampler=sampler, grid_resolution=8, march_steps=32, samples_per_ray=8
+    )
+    changed = dataclasses.replace(
+        base, batch_size=32, max_steps=7, lr_init=1.0, lr_final=0.5, lr_warmup_steps=3,
+        lr_warmup_mult=0.5, lr_schedule="exponential_original", lr_decay_steps=5,
+        adam_eps=0.1, seed=9, density_noise=2.0, grid_update_every=3, grid_update_cells=5,
+        grid_warmup_steps=4, grid_decay=0.5, samples_per_ray=3, cull_samples_per_ray=2,
+        max_samples_per_ray=2, compaction="per_ray",
+    )  # fmt: skip
+    unchanged = [f for f in config_lib._TRAIN_STEP_ONLY if getattr(changed, f) == getattr(base, f)]
+    assert unchanged == []
+    assert changed.for_rendering() == base.for_rendering()
+    params = model.init_params(jax.random.key(0), base)
+    rng = np.random.default_rng(0)
+    directions = jnp.asarray(rng.normal(size=(16, 3)), jnp.float32)
+    origins = -3.0 * unit_vectors(directions)
+    rays = Rays(origins, directions, unit_vectors(directions))
+    occupied = jnp.ones((8, 8, 8), bool).at[:4].set(False) if sampler == "occupancy" else None
+    full = model.render_chunk(params, rays, changed.for_compile(), None, occupied)
+    normalized = model.render_chunk(params, rays, base.for_rendering(), None, occupied)
+    for a, b in zip(full, normalized, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -172,20 +172,14 @@ def test_killed_anywhere_resumes_to_the_uninterrupted_result(cfg, tmp_path, star
     assert first.finish() == -signal.SIGKILL
     assert (ckpt_dir / "50").is_dir() and not (ckpt_dir / "100").exists()
 
-    # 2. SIGKILL mid-training, soon after step 175 was printed.
-    second = start_trainer(flagfile, tmp_path)
-    second.wait_for_line("step 175/300")
-    second.proc.send_signal(signal.SIGKILL)
-    assert second.finish() == -signal.SIGKILL
-    assert "a checkpoint write that never finished" in second.output
-    assert f"Resumed from {ckpt_dir / '50'}" in second.output
-    assert not list(ckpt_dir.glob("*orbax-checkpoint-tmp*"))
-
-    # 3. Run to the end; the result is the uninterrupted run's, bit for bit.
+    # 2. Run to the end: the unfinished write is cleared away, training resumes from
+    #    step 50, and the result is the uninterrupted run's, bit for bit. (A kill
+    #    between checkpoint writes: test_occupancy_runs' kill test, the same code path.)
     last = start_trainer(flagfile, tmp_path)
     assert last.finish() == 0, last.output
-    resumed_from = re.search(r"Resumed from .*/checkpoints/(\d+)", last.output)
-    assert resumed_from and int(resumed_from.group(1)) >= 150, last.output
+    assert "a checkpoint write that never finished" in last.output
+    assert f"Resumed from {ckpt_dir / '50'}" in last.output
+    assert not list(ckpt_dir.glob("*orbax-checkpoint-tmp*"))
     final = _restore_final(run_dir, run_cfg)
     assert int(final.step) == 300
     assert _leaves_equal(final.params, reference.params)

@@ -311,6 +311,72 @@ def test_packing_keeps_whole_rays_in_order():
     )
 
 
+def test_thinning_partitions_each_rays_kept_steps_by_phase():
+    rng = np.random.default_rng(3)
+    keep = jnp.asarray(rng.uniform(size=(6, 50)) < [[0.0], [0.05], [0.3], [0.5], [0.9], [1.0]])
+    counts = np.asarray(jnp.sum(keep, axis=-1))
+    cap = 7
+    strides = np.maximum(1, -(-counts // cap))
+    chosen_per_phase = []
+    for offset in range(int(strides.max())):
+        # The phase draw that picks this offset on every ray that has it.
+        phase = jnp.asarray(np.minimum((offset + 0.5) / strides, 0.999), jnp.float32)
+        chosen, stride = sampling.thin_kept_steps(keep, cap, phase)
+        np.testing.assert_array_equal(stride, strides)
+        chosen = np.asarray(chosen)
+        assert not np.any(chosen & ~np.asarray(keep))
+        assert np.all(chosen.sum(axis=-1) <= cap)
+        chosen_per_phase.append(np.where((offset < strides)[:, None], chosen, False))
+    # The s phases of a ray split its kept steps: each is chosen by exactly one, so a
+    # uniform phase keeps n / s of them on average and s step lengths each sum to n.
+    np.testing.assert_array_equal(np.sum(chosen_per_phase, axis=0), np.asarray(keep))
+    # Rays within the cap keep every step.
+    within = counts <= cap
+    default, _ = sampling.thin_kept_steps(keep, cap, None)
+    np.testing.assert_array_equal(np.asarray(default)[within], np.asarray(keep)[within])
+
+
+def test_thinned_march_of_a_constant_slab_keeps_its_opacity_on_average():
+    # All cells occupied: a ray's kept steps are its chord of the box. With constant
+    # density, thinning to every s-th step of s step lengths keeps the optical depth
+    # exactly when s divides the count, and on average over the phases always.
+    config = _config(march_steps=200, samples_per_ray=200, max_samples_per_ray=9)
+    unthinned = dataclasses.replace(config, max_samples_per_ray=0)
+    occupied = jnp.ones((4**3,), bool)
+    rays = _rays(8)
+    sigma = 0.7
+
+    def slab(ray_index, t):
+        return jnp.full((t.shape[0], 3), 0.5), jnp.full(t.shape, sigma)
+
+    jitter = jax.random.uniform(jax.random.key(0), (8,))
+    run = jax.jit(
+        lambda c, phase: marching.train_pass(slab, rays, occupied, c, jitter, phase=phase),
+        static_argnums=0,
+    )
+    dense = run(unthinned, None)
+    assert np.all(dense.fits)
+    counts = np.asarray(dense.num_kept)
+    strides = -(-counts // 9)
+    assert np.all(strides > 1)  # Every chord is longer than the cap.
+    depth = -np.log1p(-np.asarray(dense.acc, np.float64))
+    np.testing.assert_allclose(depth, sigma * counts * grid_lib.march_step(BOX, 200), rtol=1e-4)
+    depths = []
+    for offset in range(int(strides.max())):
+        phase = jnp.asarray(np.minimum((offset + 0.5) / strides, 0.999), jnp.float32)
+        thinned = run(config, phase)
+        assert np.all(np.asarray(thinned.num_samples) <= 9) and np.all(thinned.fits)
+        taken = np.asarray(thinned.num_samples)
+        np.testing.assert_array_equal(taken, -(-(counts - offset) // strides))
+        depths.append(-np.log1p(-np.asarray(thinned.acc, np.float64)))
+    depths = np.asarray(depths)
+    for ray in range(8):
+        per_phase = depths[: strides[ray], ray]
+        np.testing.assert_allclose(per_phase.mean(), depth[ray], rtol=1e-4)
+        if counts[ray] % strides[ray] == 0:
+            np.testing.assert_allclose(per_phase, depth[ray], rtol=1e-4)
+
+
 def test_segmented_cumsum_restarts_at_every_ray():
     values = jnp.asarray([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
     ids = jnp.asarray([0, 0, 2, 2, 2, 3])
@@ -330,6 +396,7 @@ def test_segmented_cumsum_restarts_at_every_ray():
         ({"grid_threshold": 0.0}, "--grid_threshold"),
         ({"samples_per_ray": 0}, "--samples_per_ray"),
         ({"march_steps": 0}, "--march_steps"),
+        ({"max_samples_per_ray": -1}, "--max_samples_per_ray"),
     ],
 )
 def test_bad_occupancy_flags_are_refused(changes, flag):
@@ -339,9 +406,24 @@ def test_bad_occupancy_flags_are_refused(changes, flag):
 
 def test_grid_box_defaults_and_spelling():
     assert Config().grid_bounds == ((-1.5,) * 3, (1.5,) * 3)
-    assert Config(dataset="llff").grid_bounds == ((-1.0,) * 3, (1.0,) * 3)
+    # NDC: the depth range [-1, 1], and room beside the reference camera's frustum.
+    assert Config(dataset="llff").grid_bounds == ((-1.5, -1.5, -1.0), (1.5, 1.5, 1.0))
+    assert Config(dataset="llff", spherify=True).grid_bounds == ((-1.0,) * 3, (1.0,) * 3)
     assert Config(grid_box="2").grid_bounds == ((-2.0,) * 3, (2.0,) * 3)
     assert Config(grid_box="-1,-2,-3,1,2,3").grid_bounds == ((-1, -2, -3), (1, 2, 3))
+
+
+def test_rays_leaving_the_box_are_counted_and_warned_about():
+    origins = np.asarray([[0.0, 0.0, -1.0], [0.5, 0.0, -1.0], [0.9, 0.0, -1.0], [2.0, 0, -1]])
+    # Towards +z; the third drifts out through x = 1 before t = 1, the fourth starts out.
+    directions = np.asarray([[0.0, 0.0, 2.0], [0.3, 0.0, 2.0], [0.3, 0.0, 2.0], [0, 0, 2.0]])
+    cube = ((-1.0,) * 3, (1.0,) * 3)
+    assert grid_lib.fraction_leaving_box(origins, directions, 0.0, 1.0, cube) == 0.5
+    assert grid_lib.fraction_leaving_box(origins, directions, 0.0, 0.25, cube) == 0.25
+    (warning,) = grid_lib.ndc_box_warnings(cube, origins, directions, 0.0, 1.0)
+    assert warning.startswith("50.0% of the training rays leave") and "--grid_box" in warning
+    wide = ((-2.5, -1.0, -1.0), (2.5, 1.0, 1.0))
+    assert grid_lib.ndc_box_warnings(wide, origins, directions, 0.0, 1.0) == []
 
 
 def test_culling_drops_only_steps_behind_opaque_matter():

@@ -35,7 +35,8 @@ def occupancy_scene(tmp_path_factory):
 @pytest.fixture(scope="module")
 def occupancy_config(tiny_config, occupancy_scene):
     # One config for every test (they stop early with until_step and share one
-    # compiled step): a grid update every 2 steps, real occupancy from step 8 on.
+    # compiled step): a grid update every 2 steps, real occupancy from step 8 on, and
+    # rays thinned to 16 samples (so kills, resumes and two devices cover the thinning).
     return dataclasses.replace(
         tiny_config,
         data_dir=str(occupancy_scene),
@@ -47,6 +48,7 @@ def occupancy_config(tiny_config, occupancy_scene):
         grid_warmup_steps=8,
         march_steps=64,
         samples_per_ray=12,
+        max_samples_per_ray=16,
         random_background=True,
         density_noise=0.5,
         max_steps=MAX_STEPS,

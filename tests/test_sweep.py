@@ -678,9 +678,10 @@ def test_without_matplotlib_the_tables_are_still_written(
 def test_a_sweep_stopped_by_sigterm_resumes_to_the_same_results(
     finished_sweep, tiny_inputs, tmp_path
 ):
-    """A real SIGTERM to a running sweep of two runs, first serial (one training), then,
-    resumed two in parallel, again: its trainers save and stop, the sweep exits with
-    130 each time, and running it once more gives the uninterrupted tables."""
+    """A real SIGTERM to a sweep training its two runs in parallel: both trainers save
+    and stop, the sweep exits with 130, and running it again gives the uninterrupted
+    tables. (Serial and parallel sweeps share the runner: --parallel only sizes its
+    thread pool.)"""
     original, _ = finished_sweep
     base, data_dir = tiny_inputs
     sweep_dir = tmp_path / "tiny"
@@ -690,27 +691,26 @@ def test_a_sweep_stopped_by_sigterm_resumes_to_the_same_results(
         JAX_COMPILATION_CACHE_DIR=str(base.parent / "jax_cache"),
         JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
     )
-    for parallel in (1, 2):
-        args = [f"--base={base}", *[f"--grid={spec}" for spec in TINY_GRID], "--seeds=0",
-                f"--data_dir={data_dir}", f"--sweep_dir={sweep_dir}", "--eval_max_images=1",
-                f"--parallel={parallel}"]  # fmt: skip
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "experiments.sweep", *args], stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, text=True, cwd=REPO_ROOT, env=env,
-        )  # fmt: skip
-        try:
-            deadline = time.monotonic() + 240
-            # The running trainers have written their first checkpoint: stop the sweep.
-            while len(list(sweep_dir.glob("*/checkpoints/5"))) < parallel:
-                assert proc.poll() is None, proc.stdout.read()
-                assert time.monotonic() < deadline, "the sweep's runs never checkpointed"
-                time.sleep(0.05)
-            proc.send_signal(signal.SIGTERM)
-            output, _ = proc.communicate(timeout=120)
-        finally:
-            proc.kill()
-        assert proc.returncode == 130, output
-        assert "interrupted" in output, output
-        assert "no" in [row["finished"] for row in _read_csv(sweep_dir / "results.csv")]
+    args = [f"--base={base}", *[f"--grid={spec}" for spec in TINY_GRID], "--seeds=0",
+            f"--data_dir={data_dir}", f"--sweep_dir={sweep_dir}", "--eval_max_images=1",
+            "--parallel=2"]  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.sweep", *args], stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True, cwd=REPO_ROOT, env=env,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        # Both running trainers have written their first checkpoint: stop the sweep.
+        while len(list(sweep_dir.glob("*/checkpoints/5"))) < 2:
+            assert proc.poll() is None, proc.stdout.read()
+            assert time.monotonic() < deadline, "the sweep's runs never checkpointed"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        output, _ = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, output
+    assert "interrupted" in output, output
+    assert "no" in [row["finished"] for row in _read_csv(sweep_dir / "results.csv")]
     _run_tiny_sweep(sweep_dir, tiny_inputs)
     assert _metrics_only(sweep_dir) == _metrics_only(original)
