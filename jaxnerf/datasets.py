@@ -101,17 +101,24 @@ def split_rays(split: SceneSplit, config: Config) -> tuple[rays_lib.Rays, np.nda
     return rays, split_pixels(split, config)
 
 
-def grid_box_warnings(split: SceneSplit, config: Config, every: int = 97) -> list[str]:
+def grid_box_warnings(split: SceneSplit, config: Config, rays_per_side: int = 64) -> list[str]:
     """What looks wrong about the occupancy grid's box for a split's cameras.
 
     World rays: cameras inside the box, or none looking at it (grid.box_warnings).
-    NDC rays: rays leaving the box between near and far, checked on every
-    `every`-th ray of the split (grid.ndc_box_warnings).
+    NDC rays: rays leaving the box between near and far (grid.ndc_box_warnings),
+    checked on the rays of each camera shrunk to about rays_per_side pixels a side
+    (the same field of view, so the same spread of rays at a fraction of the memory).
     """
     if not config.use_ndc:
         return grid_lib.box_warnings(config.grid_bounds, split.camera_to_worlds)
-    rays, _ = split_rays(split, config)
-    origins, directions = rays.origins[::every], rays.directions[::every]
+    shrink = max(1, min(split.height, split.width) // rays_per_side)
+    height, width = split.height // shrink, split.width // shrink
+
+    def one(pose):
+        return camera_rays(height, width, split.focal * width / split.width, pose, config)
+
+    rays = jax.jit(jax.vmap(one))(split.camera_to_worlds)
+    origins, directions = (np.asarray(x).reshape(-1, 3) for x in (rays.origins, rays.directions))
     return grid_lib.ndc_box_warnings(
         config.grid_bounds, origins, directions, config.near, config.far
     )
