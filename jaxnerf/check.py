@@ -161,12 +161,10 @@ def summarize(config: Config, splits: dict[str, scene_files.SceneSplit]) -> str:
                 f"for {outside} of {len(all_poses)} cameras; check --near and --far."
             )
     if config.sampler == "occupancy":
-        lo, hi = config.grid_bounds
         frame = "NDC" if config.use_ndc else "world"
-        corners = [f"[{', '.join(f'{v:g}' for v in corner)}]" for corner in (lo, hi)]
         lines.append(
-            f"occupancy grid: {config.grid_resolution}^3 cells over {corners[0]} to "
-            f"{corners[1]} ({frame} coordinates, --grid_box)."
+            f"occupancy grid: {config.grid_resolution}^3 cells over "
+            f"{grid_lib.box_text(config.grid_bounds)} ({frame} coordinates, --grid_box)."
         )
         if config.use_ndc:
             warnings.extend(datasets.grid_box_warnings(splits["train"], config))

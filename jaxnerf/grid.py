@@ -173,6 +173,11 @@ def ray_box_interval(
     return t_enter, t_exit
 
 
+def box_text(box: Box) -> str:
+    """The box as people read it in messages: '[x0, y0, z0] to [x1, y1, z1]'."""
+    return " to ".join(f"[{', '.join(f'{v:g}' for v in corner)}]" for corner in box)
+
+
 def fraction_leaving_box(origins, directions, near: float, far: float, box: Box) -> float:
     """The fraction of rays whose segment from near to far does not stay in the box.
 
@@ -200,9 +205,8 @@ def ndc_box_warnings(box: Box, origins, directions, near: float, far: float) -> 
     leaving = fraction_leaving_box(origins, directions, near, far, box)
     if leaving <= 0.001:
         return []
-    box_text = f"[{', '.join(f'{v:g}' for v in box[0])}] to [{', '.join(f'{v:g}' for v in box[1])}]"
     return [
-        f"{leaving:.1%} of the training rays leave the occupancy grid's box {box_text} "
+        f"{leaving:.1%} of the training rays leave the occupancy grid's box {box_text(box)} "
         "(--grid_box, NDC coordinates) between near and far: their pixels get no "
         "samples there. Widen the box's x and y range, e.g. "
         "--grid_box=-2,-2,-1,2,2,1."
@@ -225,11 +229,10 @@ def box_warnings(box: Box, camera_to_worlds) -> list[str]:
     lo, hi = np.asarray(box[0]), np.asarray(box[1])
     warnings = []
     inside = np.all((centres > lo) & (centres < hi), axis=-1)
-    box_text = f"[{', '.join(f'{v:g}' for v in box[0])}] to [{', '.join(f'{v:g}' for v in box[1])}]"
     if inside.any():
         warnings.append(
             f"{int(inside.sum())} of {len(poses)} cameras are inside the occupancy grid's box "
-            f"{box_text} (--grid_box): it should hold the scene, not the cameras."
+            f"{box_text(box)} (--grid_box): it should hold the scene, not the cameras."
         )
     t_enter, t_exit = ray_box_interval(
         jnp.asarray(centres, jnp.float32), jnp.asarray(looks, jnp.float32), box
@@ -237,7 +240,7 @@ def box_warnings(box: Box, camera_to_worlds) -> list[str]:
     hits = np.asarray(t_exit) > np.maximum(np.asarray(t_enter), 0.0)
     if not hits.any():
         warnings.append(
-            f"no camera looks at the occupancy grid's box {box_text} (--grid_box): the scene "
+            f"no camera looks at the occupancy grid's box {box_text(box)} (--grid_box): the scene "
             "is probably elsewhere; --grid_box takes 'x0,y0,z0,x1,y1,z1'."
         )
     return warnings
