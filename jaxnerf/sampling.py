@@ -12,6 +12,17 @@ import jax
 import jax.numpy as jnp
 
 
+def kept_rank(keep: jnp.ndarray) -> jnp.ndarray:
+    """The rank of each step among the kept steps of its ray (0 for the first kept one).
+
+    keep: [num_rays, num_steps] bool.
+    Returns: [num_rays, num_steps] int32, the kept steps before and at each step, less 1.
+    An associative scan, not jnp.cumsum: XLA lowers that to a reduce-window, which on
+    CPUs costs num_steps additions per step (3x the time at 385 steps).
+    """
+    return jax.lax.associative_scan(jnp.add, keep.astype(jnp.int32), axis=-1) - 1
+
+
 def stratified_samples(
     jitter: jnp.ndarray | None,
     near: float | jnp.ndarray,
@@ -145,7 +156,7 @@ def thin_kept_steps(
     stride = jnp.maximum(1, (count + max_per_ray - 1) // max_per_ray)
     draw = 0.5 if phase is None else phase
     offset = jnp.minimum(jnp.floor(draw * stride).astype(jnp.int32), stride - 1)
-    rank = jnp.cumsum(keep, axis=-1, dtype=jnp.int32) - 1
+    rank = kept_rank(keep)
     chosen = keep & (rank % stride[:, None] == offset[:, None])
     return chosen, stride
 
@@ -197,7 +208,7 @@ def first_samples_per_ray(keep: jnp.ndarray, per_ray: int) -> PackedSamples:
     keep: [num_rays, num_steps] bool.
     """
     num_rays, num_steps = keep.shape
-    slot = jnp.cumsum(keep, axis=-1, dtype=jnp.int32) - 1
+    slot = kept_rank(keep)
     # Unkept steps and steps past per_ray go to column per_ray, which is dropped.
     target = jnp.where(keep & (slot < per_ray), slot, per_ray)
     rows = jnp.broadcast_to(jnp.arange(num_rays)[:, None], keep.shape)

@@ -77,3 +77,14 @@ def test_fine_samples_are_sorted_merged_and_gradient_free():
         return jnp.sum(sampling.fine_samples(uniform, coarse, w, 16))
 
     np.testing.assert_array_equal(jax.grad(total)(weights), 0.0)
+
+
+def test_kept_rank_counts_the_kept_steps_before_each_step():
+    # Against numpy's running sum, on march-sized rows (385 steps, odd) and on a row
+    # of one step; unkept steps carry the rank of the last kept one before them.
+    rng = np.random.default_rng(0)
+    for shape in [(7, 385), (3, 1)]:
+        keep = rng.random(shape) < 0.3
+        np.testing.assert_array_equal(
+            np.asarray(sampling.kept_rank(jnp.asarray(keep))), np.cumsum(keep, axis=-1) - 1
+        )
