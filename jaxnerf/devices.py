@@ -114,6 +114,25 @@ def processes(mesh: Mesh) -> tuple[int, int]:
     return len(indices), devices_per_process
 
 
+# Feature flags of native bfloat16 arithmetic in Linux's /proc/cpuinfo: x86's
+# AVX512-BF16 and AMX-BF16, Arm's BF16 extension. Without them XLA emulates bfloat16
+# matmuls, and --mixed_precision runs slower than float32.
+BFLOAT16_CPU_FLAGS = ("avx512_bf16", "amx_bf16", "bf16")
+
+
+def cpu_has_bfloat16(cpuinfo: str) -> bool | None:
+    """Whether the CPU that /proc/cpuinfo's text `cpuinfo` describes multiplies
+    bfloat16 natively; None when the text lists no feature flags."""
+    flags: set[str] = set()
+    for line in cpuinfo.splitlines():
+        name, _, value = line.partition(":")
+        if name.strip() in ("flags", "Features"):
+            flags.update(value.split())
+    if not flags:
+        return None
+    return any(flag in flags for flag in BFLOAT16_CPU_FLAGS)
+
+
 def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
 

@@ -373,6 +373,9 @@ def _train(config: Config, until_step: int | None, stop: _StopRequest) -> traini
     if config.sampler == "occupancy":
         for warning in datasets.grid_box_warnings(split, config):
             print(f"Warning: {warning}")
+    precision_warning = slow_mixed_precision_warning(config, mesh)
+    if precision_warning:
+        print(f"Warning: {precision_warning}")
     central_rays = None
     if config.precrop_steps > 0:
         # Global ray indices (all images, image-major), whatever this process holds.
@@ -417,6 +420,29 @@ def _train(config: Config, until_step: int | None, stop: _StopRequest) -> traini
             live.close()
         board.close()
         checkpointer.close()
+
+
+# Where Linux lists the CPU's feature flags.
+CPUINFO = pathlib.Path("/proc/cpuinfo")
+
+
+def slow_mixed_precision_warning(config: Config, mesh) -> str | None:
+    """The warning for --mixed_precision on CPUs without native bfloat16 (None where
+    it does not apply or the flags cannot be read)."""
+    if not config.mixed_precision or mesh.devices.flat[0].platform != "cpu":
+        return None
+    try:
+        native = devices.cpu_has_bfloat16(CPUINFO.read_text())
+    except OSError:
+        return None
+    if native is not False:
+        return None
+    return (
+        f"--mixed_precision on a CPU without bfloat16 instructions (none of "
+        f"{', '.join(devices.BFLOAT16_CPU_FLAGS)} in {CPUINFO}): XLA emulates its bfloat16 "
+        "matmuls, slower than float32 (0.83x float32's speed on a 2-core Xeon). Add "
+        "--nomixed_precision to train faster here."
+    )
 
 
 def _live_viewer(config: Config, split):

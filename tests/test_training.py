@@ -155,3 +155,46 @@ def test_non_finite_steps_are_skipped_then_stop_training(scene_config, tmp_path,
     restored = checkpointer.restore(training.init_state(cfg))
     assert _leaves_equal(restored.params, training.init_state(cfg).params)
     checkpointer.close()
+
+
+_XEON_FLAGS = "flags\t\t: fpu sse sse2 avx2 fma avx512f avx512bw avx512vl"
+
+
+@pytest.mark.parametrize(
+    "cpuinfo, native",
+    [
+        (f"processor\t: 0\n{_XEON_FLAGS}\n", False),
+        (f"processor\t: 0\n{_XEON_FLAGS} avx512_bf16 amx_tile\n", True),
+        ("processor\t: 0\nFeatures\t: fp asimd sve bf16 i8mm\n", True),  # Arm (Graviton3)
+        ("processor\t: 0\nFeatures\t: fp asimd evtstrm crc32\n", False),  # Arm without BF16
+        ("processor\t: 0\nmodel name\t: unknown\n", None),  # No flags to go by.
+    ],
+)
+def test_cpu_bfloat16_support_is_read_from_cpuinfo_flags(cpuinfo, native):
+    from jaxnerf import devices
+
+    assert devices.cpu_has_bfloat16(cpuinfo) is native
+
+
+def test_mixed_precision_on_a_cpu_without_bfloat16_warns_at_start(
+    scene_config, tmp_path, monkeypatch, capsys
+):
+    from jaxnerf import devices
+
+    cpuinfo = tmp_path / "cpuinfo"
+    monkeypatch.setattr(train_lib, "CPUINFO", cpuinfo)
+    mesh = devices.device_mesh()
+    mixed = dataclasses.replace(scene_config, mixed_precision=True)
+    cpuinfo.write_text(f"{_XEON_FLAGS}\n")
+    warning = train_lib.slow_mixed_precision_warning(mixed, mesh)
+    assert "--mixed_precision on a CPU without bfloat16" in warning
+    assert str(cpuinfo) in warning and "--nomixed_precision" in warning
+    assert train_lib.slow_mixed_precision_warning(scene_config, mesh) is None  # float32
+    cpuinfo.write_text(f"{_XEON_FLAGS} avx512_bf16\n")
+    assert train_lib.slow_mixed_precision_warning(mixed, mesh) is None
+    cpuinfo.unlink()
+    assert train_lib.slow_mixed_precision_warning(mixed, mesh) is None  # Unreadable.
+    # The trainer prints it before its first step.
+    cpuinfo.write_text(f"{_XEON_FLAGS}\n")
+    train_lib.train(dataclasses.replace(mixed, train_dir=str(tmp_path / "run")), until_step=0)
+    assert f"Warning: {warning}" in capsys.readouterr().out
