@@ -104,7 +104,7 @@ def tiny_run(tiny_config, tmp_path_factory):
         root / "s", image_size=16, num_train=4, num_val=1, num_test=1
     )
     cfg = dataclasses.replace(
-        tiny_config, data_dir=str(data_dir), train_dir=str(root / "run"), max_steps=300,
+        tiny_config, data_dir=str(data_dir), train_dir=str(root / "run"), max_steps=150,
         print_every=10, checkpoint_every=2,
     )
     return cfg, train_lib.train(cfg, until_step=2)

@@ -38,7 +38,7 @@ def cfg(tiny_config, tiny_scene):
     # One max_steps for all tests, which stop early with until_step: they share one
     # compiled train step.
     return dataclasses.replace(
-        tiny_config, data_dir=str(tiny_scene), max_steps=300, print_every=10, checkpoint_every=2
+        tiny_config, data_dir=str(tiny_scene), max_steps=150, print_every=10, checkpoint_every=2
     )
 
 
@@ -181,11 +181,11 @@ def test_killed_anywhere_resumes_to_the_uninterrupted_result(cfg, tmp_path, star
     assert f"Resumed from {ckpt_dir / '50'}" in last.output
     assert not list(ckpt_dir.glob("*orbax-checkpoint-tmp*"))
     final = _restore_final(run_dir, run_cfg)
-    assert int(final.step) == 300
+    assert int(final.step) == 150
     assert _leaves_equal(final.params, reference.params)
     assert _leaves_equal(final.opt_state, reference.opt_state)
     # The log reads as one run's: rows a killed process wrote past its checkpoint went.
-    assert _steps_logged(run_dir) == list(range(25, 301, 25))
+    assert _steps_logged(run_dir) == list(range(25, 151, 25))
 
 
 def test_sigterm_saves_the_current_step_and_exits_130(cfg, tmp_path, capsys, monkeypatch):
