@@ -18,6 +18,7 @@ from collections.abc import Callable
 import flax
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Box = tuple[tuple[float, float, float], tuple[float, float, float]]
 
@@ -184,12 +185,11 @@ def fraction_leaving_box(origins, directions, near: float, far: float, box: Box)
     origins, directions: [num_rays, 3] (numpy); the box is convex, so a segment stays
     inside when both of its ends do.
     """
-    import numpy as np
-
+    origins, directions = np.asarray(origins), np.asarray(directions)
     lo, hi = np.asarray(box[0]), np.asarray(box[1])
     inside = np.ones(len(origins), bool)
     for t in (near, far):
-        ends = np.asarray(origins) + t * np.asarray(directions)
+        ends = origins + t * directions
         inside &= np.all((ends >= lo - 1e-6) & (ends <= hi + 1e-6), axis=-1)
     return float(1.0 - np.mean(inside)) if len(origins) else 0.0
 
@@ -222,8 +222,6 @@ def box_warnings(box: Box, camera_to_worlds) -> list[str]:
     camera_to_worlds: [N, 4, 4] or [N, 3, 4] poses (OpenGL convention: look = -z).
     Returns: warning sentences (empty when the box looks right).
     """
-    import numpy as np
-
     poses = np.asarray(camera_to_worlds, np.float64)
     centres, looks = poses[:, :3, 3], -poses[:, :3, 2]
     lo, hi = np.asarray(box[0]), np.asarray(box[1])
