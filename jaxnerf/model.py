@@ -205,6 +205,33 @@ def init_params(key: jax.Array, config: Config) -> Params:
     return _init_params(key, config.for_rendering())
 
 
+def glorot_uniform_params(key: jax.Array, shapes: Any) -> Params:
+    """Parameters of the shapes of `shapes` (a tree of ShapeDtypeStructs, as
+    jax.eval_shape gives Flax's init): every 2-D kernel [fan_in, fan_out] drawn
+    Glorot-uniform, U(-l, l) with l = sqrt(6 / (fan_in + fan_out)), the distribution
+    of nn.initializers.glorot_uniform, and every bias 0.
+
+    All kernels come from one uniform draw, sliced in the tree's order: Flax's init
+    draws each kernel with its own threefry hash, and XLA:CPU takes about 0.1 s to
+    compile each, so one network's init compiled in 2.9 s on the 2-core CPU (the
+    start of every training run, evaluation and test that builds a network).
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(shapes)
+    kernel_sizes = [leaf.size if leaf.ndim == 2 else 0 for leaf in leaves]
+    draws = jax.random.uniform(key, (sum(kernel_sizes),), jnp.float32, -1.0, 1.0)
+    values, start = [], 0
+    for leaf, size in zip(leaves, kernel_sizes, strict=True):
+        if leaf.ndim == 2:
+            limit = np.sqrt(6.0 / sum(leaf.shape))
+            values.append((limit * draws[start : start + size]).reshape(leaf.shape).astype(leaf.dtype))
+        elif leaf.ndim == 1:
+            values.append(jnp.zeros(leaf.shape, leaf.dtype))
+        else:
+            raise ValueError(f"no initialiser for a parameter of shape {leaf.shape}")
+        start += size
+    return jax.tree_util.tree_unflatten(treedef, values)
+
+
 # One program instead of the dozens of one-operation programs Flax's init compiles
 # when run op by op (seconds on a 2-core CPU).
 @functools.partial(jax.jit, static_argnames="config")
@@ -212,12 +239,14 @@ def _init_params(key: jax.Array, config: Config) -> Params:
     mlp = make_mlp(config)
     points = jnp.zeros((1, 1, encoding.encoded_size(3, config.num_freqs_xyz, config.include_input)))
     dirs = jnp.zeros((1, encoding.encoded_size(3, config.num_freqs_dir, config.include_input)))
+    # Flax's init only for the shapes (traced, never run); the values in one draw.
+    shapes = jax.eval_shape(mlp.init, key, points, dirs)["params"]
     coarse_key, fine_key = jax.random.split(key)
     if config.sampler == "occupancy":
-        return {"field": mlp.init(coarse_key, points, dirs)["params"]}
-    params = {"coarse": mlp.init(coarse_key, points, dirs)["params"]}
+        return {"field": glorot_uniform_params(coarse_key, shapes)}
+    params = {"coarse": glorot_uniform_params(coarse_key, shapes)}
     if config.num_fine_samples > 0:
-        params["fine"] = mlp.init(fine_key, points, dirs)["params"]
+        params["fine"] = glorot_uniform_params(fine_key, shapes)
     return params
 
 

@@ -42,6 +42,8 @@ from jaxnerf.images import depth_colors, to_uint8
 from jaxnerf.viewer_camera import Intrinsics, ViewCamera
 
 MODES = ("RGB", "Depth", "Opacity")
+# Frames go to the browser as JPEGs of this quality.
+JPEG_QUALITY = 90
 # The moving camera's frames have this many times fewer rows (and columns).
 PREVIEW_DIVISOR = 4
 # The camera counts as resting this long after its last move.
@@ -589,7 +591,7 @@ class Viewer:
             return
         image = frame_image(rendered, settings.mode, self.config)
         job.tab.client.scene.set_background_image(
-            image, format="jpeg", jpeg_quality=90, depth=composite_depth(rendered, config)
+            image, format="jpeg", jpeg_quality=JPEG_QUALITY, depth=composite_depth(rendered, config)
         )
         with self._wake:
             job.tab.shown, job.tab.shown_full = job.key, job.full

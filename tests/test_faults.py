@@ -509,17 +509,20 @@ def test_blank_means_all_transparent_or_on_blender_scenes_all_opaque():
 
 
 def _white_scene_config(cfg, train_dir, **changes):
-    # A high rate empties the tiny network's space within three steps.
-    return dataclasses.replace(
-        cfg,
+    # A high rate empties the tiny network's space within three steps, from most seeds
+    # (seeds 0 and 2-5 at step 2; seed 1 settles on white colour at partial opacity,
+    # which fits white pixels as well: the test starts from seed 2, whose restart, 3,
+    # collapses too).
+    values = dict(
         train_dir=str(train_dir),
+        seed=2,
         max_steps=6,
         lr_init=0.2,
         lr_final=0.2,
         blank_check_steps=6,
         blank_patience=2,
-        **changes,
     )
+    return dataclasses.replace(cfg, **{**values, **changes})
 
 
 @pytest.fixture
@@ -537,19 +540,19 @@ def white_images(monkeypatch):
 def test_blank_render_restart_equals_a_run_with_the_next_seed(cfg, tmp_path, capsys, white_images):
     restarted = train_lib.train(_white_scene_config(cfg, tmp_path / "a", blank_restarts=1))
     out = capsys.readouterr().out
-    assert out.count("Restarting from step 0 with seed 1") == 1 and "--seed=1" in out
-    # Seed 1 collapses too; with no restart left, that is a warning.
+    assert out.count("Restarting from step 0 with seed 3") == 1 and "--seed=3" in out
+    # Seed 3 collapses too; with no restart left, that is a warning.
     assert out.count("Warning: the render has been blank") == 1, out
-    (aside,) = (tmp_path / "a").glob("blank_seed0-*")
+    (aside,) = (tmp_path / "a").glob("blank_seed2-*")
     assert (aside / "checkpoints").is_dir()
     events = [json.loads(line) for line in (aside / "metrics.jsonl").read_text().splitlines()]
-    assert [(e["event"], e["seed"]) for e in events if "event" in e] == [("blank_render", 0)]
-    direct = train_lib.train(_white_scene_config(cfg, tmp_path / "b", seed=1))
+    assert [(e["event"], e["seed"]) for e in events if "event" in e] == [("blank_render", 2)]
+    direct = train_lib.train(_white_scene_config(cfg, tmp_path / "b", seed=3))
     assert int(restarted.step) == int(direct.step) == 6
     assert _leaves_equal(restarted.params, direct.params)
     # Resuming the restarted run keeps its seed: nothing left to train, same state.
     again = train_lib.train(_white_scene_config(cfg, tmp_path / "a", blank_restarts=1))
-    assert "seed 1" in capsys.readouterr().out
+    assert "seed 3" in capsys.readouterr().out
     assert _leaves_equal(again.params, direct.params)
 
 

@@ -206,7 +206,9 @@ def test_mesh_command_writes_a_ply_and_refuses_an_uncrossed_threshold(tiny_run, 
         lambda p: density(state.params["fine"], p, config=cfg.for_compile()),
         cfg.grid_bounds, 32,
     )  # fmt: skip
-    threshold = float(np.median(grid))
+    # The median of the cells above the least density (after 150 steps ReLU leaves
+    # many cells at exactly 0), so that some cells lie on each side of it.
+    threshold = float(np.median(grid[grid > grid.min()]))
     assert grid.min() < threshold < grid.max()
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=REPO_ROOT)
     command = [sys.executable, "-m", "jaxnerf.mesh", f"--train_dir={cfg.train_dir}",

@@ -88,3 +88,36 @@ def test_dense_matmul_gradients_equal_autodiff_of_the_plain_product():
             assert got.dtype == jnp.float32
             scale = float(jnp.max(jnp.abs(want)))
             np.testing.assert_allclose(got, want, atol=tolerance * scale)
+
+
+def test_initial_parameters_are_glorot_uniform_like_flax_draws_them():
+    # The one-draw initialiser against Flax's own init of the same network: the same
+    # tree of shapes and dtypes, biases 0, and every kernel uniform on the Glorot
+    # interval (its bounds, mean and variance), each layer and network drawn apart.
+    cfg = Config()
+    params = model.init_params(jax.random.key(0), cfg)
+    points = jnp.zeros((1, 1, encoding.encoded_size(3, cfg.num_freqs_xyz, True)))
+    dirs = jnp.zeros((1, encoding.encoded_size(3, cfg.num_freqs_dir, True)))
+    flax_params = model.make_mlp(cfg).init(jax.random.key(0), points, dirs)["params"]
+    for name in ("coarse", "fine"):
+        assert jax.tree.structure(params[name]) == jax.tree.structure(flax_params)
+        for ours, theirs in zip(
+            jax.tree.leaves(params[name]), jax.tree.leaves(flax_params), strict=True
+        ):
+            assert ours.shape == theirs.shape and ours.dtype == theirs.dtype
+    first_values = set()
+    for layer in params["fine"].values():
+        assert "bias" not in layer or not np.any(layer["bias"])
+        kernel = np.asarray(layer["kernel"], np.float64)
+        limit = np.sqrt(6.0 / sum(kernel.shape))
+        assert np.abs(kernel).max() <= limit
+        if kernel.size >= 8192:
+            # n uniform draws: the mean within 5 standard errors of 0, the variance
+            # within 5% of limit^2 / 3, and both ends of the interval reached.
+            assert abs(kernel.mean()) < 5 * limit / np.sqrt(3 * kernel.size)
+            assert abs(kernel.var() / (limit**2 / 3) - 1) < 0.05
+            assert np.abs(kernel).max() > 0.99 * limit
+        first_values.add(float(kernel.flat[0] / limit))
+    assert len(first_values) == len(params["fine"])  # No layer repeats another's draw.
+    coarse, fine = (np.asarray(params[n]["trunk_1"]["kernel"]) for n in ("coarse", "fine"))
+    assert abs(np.corrcoef(coarse.ravel(), fine.ravel())[0, 1]) < 0.02

@@ -270,7 +270,12 @@ def _check_the_page_shows(browser: _Chromium, want: np.ndarray) -> np.ndarray:
     assert error < 0.03, error
     shift = np.median((shot - want).reshape(-1, 3), axis=0)
     assert np.abs(shift).max() < 0.02, shift  # No colour is off.
-    assert np.mean(np.abs(shot - want).max(-1) < 0.06) > 0.9
+    # Pixel by pixel, against the JPEG the viewer sends (encoded as viser encodes it
+    # without OpenCV): its chroma, kept at half resolution, is off by more than 0.06
+    # in a fifth of a 16-pixel frame's pixels.
+    sent = iio.imwrite("<bytes>", to_uint8(want), extension=".jpeg", quality=viewer.JPEG_QUALITY)
+    shown = iio.imread(sent) / 255.0
+    assert np.mean(np.abs(shot - shown).max(-1) < 0.06) > 0.9
     return shot
 
 
