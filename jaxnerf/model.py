@@ -223,7 +223,8 @@ def glorot_uniform_params(key: jax.Array, shapes: Any) -> Params:
     for leaf, size in zip(leaves, kernel_sizes, strict=True):
         if leaf.ndim == 2:
             limit = np.sqrt(6.0 / sum(leaf.shape))
-            values.append((limit * draws[start : start + size]).reshape(leaf.shape).astype(leaf.dtype))
+            kernel = limit * draws[start : start + size].reshape(leaf.shape)
+            values.append(kernel.astype(leaf.dtype))
         elif leaf.ndim == 1:
             values.append(jnp.zeros(leaf.shape, leaf.dtype))
         else:

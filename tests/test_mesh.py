@@ -14,6 +14,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from jaxnerf import encoding, model, surfaces
+from jaxnerf import mesh as mesh_app
+from jaxnerf.errors import ConfigError
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BOUNDS = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
@@ -224,9 +226,8 @@ def test_mesh_command_writes_a_ply_and_refuses_an_uncrossed_threshold(tiny_run, 
     assert f"{len(vertex)} vertices, {len(faces)} faces" in done.stdout and len(faces) > 0
     assert vertex.dtype.names[3:] == ("red", "green", "blue")
     assert os.path.isfile(os.path.join(cfg.train_dir, "mesh_2.obj"))
-    bad = subprocess.run(
-        [*command, "--threshold=1e30"], capture_output=True, text=True, env=env, cwd=tmp_path,
-        timeout=300,
-    )
-    assert bad.returncode == 2 and "Traceback" not in bad.stderr
-    assert "--threshold=1e+30 is crossed by no cell" in bad.stderr and "lower" in bad.stderr
+    # A threshold above every cell: refused, saying which way to move it (a ConfigError,
+    # which every app prints as one line with exit code 2: test_cli.py).
+    with pytest.raises(ConfigError, match=r"--threshold=1e\+30 is crossed by no cell.*lower"):
+        mesh_app.export_mesh(cfg, state.params, tmp_path / "never.ply", cfg.grid_bounds, 32, 1e30)
+    assert not (tmp_path / "never.ply").exists()

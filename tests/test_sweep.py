@@ -675,14 +675,13 @@ def test_without_matplotlib_the_tables_are_still_written(
     assert _metrics_only(sweep_dir) == _metrics_only(original)
 
 
-def test_a_sweep_stopped_by_sigterm_resumes_to_the_same_results(
-    finished_sweep, tiny_inputs, tmp_path
-):
+def test_a_sweep_stopped_by_sigterm_leaves_its_runs_resumable(tiny_inputs, tmp_path):
     """A real SIGTERM to a sweep training its two runs in parallel: both trainers save
-    and stop, the sweep exits with 130, and running it again gives the uninterrupted
-    tables. (Serial and parallel sweeps share the runner: --parallel only sizes its
-    thread pool.)"""
-    original, _ = finished_sweep
+    and stop, the sweep exits with 130 and records neither run as trained, so that the
+    next sweep resumes both from their checkpoints. (That a resumed sweep gives the
+    uninterrupted tables is test_a_killed_sweep_resumes_to_the_same_results; that a
+    trainer resumed after SIGTERM equals an uninterrupted one, test_faults'. Serial and
+    parallel sweeps share the runner: --parallel only sizes its thread pool.)"""
     base, data_dir = tiny_inputs
     sweep_dir = tmp_path / "tiny"
     env = dict(
@@ -710,7 +709,13 @@ def test_a_sweep_stopped_by_sigterm_resumes_to_the_same_results(
     finally:
         proc.kill()
     assert proc.returncode == 130, output
-    assert "interrupted" in output, output
-    assert "no" in [row["finished"] for row in _read_csv(sweep_dir / "results.csv")]
-    _run_tiny_sweep(sweep_dir, tiny_inputs)
-    assert _metrics_only(sweep_dir) == _metrics_only(original)
+    assert output.count("stopped; re-run the sweep to resume it") == 2, output
+    assert [row["finished"] for row in _read_csv(sweep_dir / "results.csv")] == ["no", "no"]
+    trained = []
+    for run in _plan(sweep_dir, tiny_inputs).runs:
+        saved = [int(p.name) for p in (run.run_dir / "checkpoints").iterdir() if p.name.isdigit()]
+        trained.append(json.loads((run.run_dir / sweep.STATUS_FILE).read_text())["trained"])
+        # A trainer stopped by the signal saved the step it was at; one that finished its
+        # 10 steps before the signal reached it is recorded as trained.
+        assert max(saved) == 10 if trained[-1] else max(saved) >= 5, (saved, output)
+    assert not all(trained), output
