@@ -7,6 +7,8 @@ every file they read (jaxnerf/scene_files.py); this module reads no file itself.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import numpy as np
 
@@ -80,8 +82,17 @@ def camera_rays(
 
     pose: [3, 4] or [4, 4] camera-to-world. Returns Rays with leading shape [H, W].
     """
-    rays = rays_lib.generate_rays(height, width, focal, pose, config.pixel_centers)
-    if config.use_ndc:
+    return _camera_rays(height, width, focal, pose, config.pixel_centers, config.use_ndc)
+
+
+# One program per image size: run op by op, the NDC warp compiled a dozen programs
+# for each new size (1.3 s on the 2-core CPU) and ran them at 0.2 s an image.
+@functools.partial(jax.jit, static_argnums=(0, 1, 4, 5))
+def _camera_rays(
+    height: int, width: int, focal: float, pose: np.ndarray, pixel_centers: bool, ndc: bool
+) -> rays_lib.Rays:
+    rays = rays_lib.generate_rays(height, width, focal, pose, pixel_centers)
+    if ndc:
         rays = rays_lib.ndc_rays(rays, height, width, focal)
     return rays
 
