@@ -1,5 +1,6 @@
 """jaxnerf.check: a summary of a valid scene (exit 0), one message for a broken one (exit 2)."""
 
+import dataclasses
 import json
 import math
 import os
@@ -132,20 +133,21 @@ def test_ndc_near_far_default_to_0_and_1_and_check_prints_the_values_used(fern_d
     assert default.returncode == 0, default.stderr
     assert "rays in NDC: samples from near 0 to far 1 " in default.stdout
     # The default NDC grid box holds every ray from near to far; the NDC cube does not:
-    # the rays of cameras beside the reference one leave it through its sides.
-    assert "leave the occupancy grid's box" not in default.stdout, default.stdout
-    given = _run_check(*scene, "--near=0.1", "--sampler=occupancy", "--grid_box=1", cwd=tmp_path)
-    assert "rays in NDC: samples from near 0.1 to far 1 " in given.stdout, given.stdout
+    # the rays of cameras beside the reference one leave it through its sides. (The
+    # flags' path is the process above; the summaries below come from the same function,
+    # called with the config the flags give. Past NDC's infinity, --far=6 is refused by
+    # the config: test_ndc_far_beyond_1_is_refused_in_the_config_too.)
+    fern = Config(dataset="llff", data_dir=str(fern_dir), factor=8, far=1.0)
+    given = check.check_scene(
+        dataclasses.replace(fern, near=0.1, sampler="occupancy", grid_box="1").validate()
+    )
+    assert "rays in NDC: samples from near 0.1 to far 1 " in given, given
     leaving = re.search(r"warning: ([\d.]+)% of the training rays leave the occupancy grid's box "
-                        r"\[-1, -1, -1\] to \[1, 1, 1\]", given.stdout)  # fmt: skip
-    assert leaving and 0.1 < float(leaving.group(1)) < 50, given.stdout
-    # Past NDC's infinity: refused, saying why.
-    beyond = _run_check(*scene, "--near=2", "--far=6", cwd=tmp_path)
-    assert beyond.returncode == 2 and "Traceback" not in beyond.stderr
-    assert "--far=6 with NDC rays" in beyond.stderr and "1 at infinity" in beyond.stderr
+                        r"\[-1, -1, -1\] to \[1, 1, 1\]", given)  # fmt: skip
+    assert leaving and 0.1 < float(leaving.group(1)) < 50, given
     # Without NDC the world-space pair is the user's to give.
-    world = _run_check(*scene, "--nondc", "--near=1", "--far=7", cwd=tmp_path)
-    assert world.returncode == 0 and "near/far: 1 / 7" in world.stdout, world.stderr
+    world = check.check_scene(dataclasses.replace(fern, ndc=False, near=1.0, far=7.0).validate())
+    assert "near/far: 1 / 7" in world, world
 
 
 def test_ndc_far_beyond_1_is_refused_in_the_config_too():
