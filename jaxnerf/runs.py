@@ -31,7 +31,7 @@ def restore_run(train_dir: str, data_dir: str = "") -> tuple[Config, training.Tr
         raise ConfigError(f"{run} holds no checkpoint yet; train first (python -m jaxnerf.train).")
     # The newest intact checkpoint: a damaged newer one is reported and skipped (the
     # trainer, on resuming, moves it aside).
-    state, _ = checkpointer.restore_newest(training.init_state(config))
+    state, _ = checkpointer.restore_newest(training.state_shapes(config))
     checkpointer.close()
     return config, state
 

@@ -70,6 +70,15 @@ def init_state(config: Config) -> TrainState:
     return _init_state(dataclasses.replace(config.for_rendering(), seed=config.seed))
 
 
+def state_shapes(config: Config) -> TrainState:
+    """init_state(config) as jax.ShapeDtypeStructs on the default device, computed by
+    tracing alone: the template a restore needs, without compiling the init program
+    (0.5-0.7 s at the start of every evaluation, render and export on a 2-core CPU)."""
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    shapes = jax.eval_shape(lambda: init_state(config))
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=device), shapes)
+
+
 # One program, rather than the dozens of one-operation programs that running Flax's
 # init op by op compiles (5.7 s of a short run's start on the 2-core CPU).
 @functools.partial(jax.jit, static_argnames="config")

@@ -71,6 +71,15 @@ def test_checkpoint_round_trip(scene_config, tmp_path):
     assert int(restored.step) == 7
     assert _leaves_equal(restored.params, state.params)
     assert _leaves_equal(restored.opt_state, state.opt_state)
+    # The template the apps restore into (shapes alone, nothing computed) gives the same.
+    shapes = training.state_shapes(scene_config)
+    assert jax.tree.structure(shapes) == jax.tree.structure(state)
+    for shape, leaf in zip(jax.tree.leaves(shapes), jax.tree.leaves(state), strict=True):
+        assert isinstance(shape, jax.ShapeDtypeStruct)
+        assert (shape.shape, shape.dtype) == (leaf.shape, leaf.dtype)
+    from_shapes = checkpointer.restore(shapes)
+    assert _leaves_equal(from_shapes.params, state.params) and int(from_shapes.step) == 7
+    assert _leaves_equal(from_shapes.opt_state, state.opt_state)
     checkpointer.close()
 
 
