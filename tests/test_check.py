@@ -151,7 +151,7 @@ def test_ndc_near_far_default_to_0_and_1_and_check_prints_the_values_used(fern_d
 
 
 def test_ndc_far_beyond_1_is_refused_in_the_config_too():
-    with pytest.raises(ConfigError, match="--far=6 with NDC rays"):
+    with pytest.raises(ConfigError, match="--far=6 with NDC rays.*1 at infinity"):
         Config(dataset="llff", near=2.0, far=6.0).validate()
     Config(dataset="llff", near=0.0, far=1.0).validate()
     Config(dataset="llff", spherify=True, near=2.0, far=6.0).validate()  # World-space rays.
