@@ -4,6 +4,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # Stands in for the infinite length of the last interval: it is opaque if dense.
 _FAR_INTERVAL = 1e10
@@ -96,15 +97,20 @@ def volume_render(
     return RenderResult(color, depth, disparity, acc, weights)
 
 
+@jax.custom_vjp
 def segmented_cumsum(values: jnp.ndarray, segment_ids: jnp.ndarray) -> jnp.ndarray:
     """Inclusive cumulative sums that restart at every new segment.
 
     values: [n] float32.
-    segment_ids: [n] int32, non-decreasing (each segment contiguous).
+    segment_ids: [n] int32, each segment contiguous (non-decreasing, or non-increasing).
     Returns: [n] float32; element i sums values j <= i of i's segment. A scan over
     (value, starts-a-segment) pairs: no sum crosses a segment, so a ray's transmittance
     does not lose precision to the optical depth of the rays before it.
     """
+    return _segmented_scan(values, segment_ids)
+
+
+def _segmented_scan(values: jnp.ndarray, segment_ids: jnp.ndarray) -> jnp.ndarray:
     starts = jnp.concatenate([jnp.ones((1,), bool), segment_ids[1:] != segment_ids[:-1]])
 
     def combine(left, right):
@@ -114,6 +120,22 @@ def segmented_cumsum(values: jnp.ndarray, segment_ids: jnp.ndarray) -> jnp.ndarr
 
     sums, _ = jax.lax.associative_scan(combine, (values, starts))
     return sums
+
+
+def _segmented_cumsum_forward(values, segment_ids):
+    return _segmented_scan(values, segment_ids), segment_ids
+
+
+def _segmented_cumsum_backward(segment_ids, cotangent):
+    # The transpose of a prefix sum within segments is the suffix sum within them: the
+    # same scan over the reversed arrays. Written out, autodiff would differentiate
+    # the scan's tree of slices and pads instead, which costs the occupancy train step
+    # about a third of its trace and compile time.
+    suffix = _segmented_scan(cotangent[::-1], segment_ids[::-1])[::-1]
+    return suffix, np.zeros(segment_ids.shape, jax.dtypes.float0)
+
+
+segmented_cumsum.defvjp(_segmented_cumsum_forward, _segmented_cumsum_backward)
 
 
 class PackedRender(NamedTuple):

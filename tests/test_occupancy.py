@@ -383,6 +383,19 @@ def test_segmented_cumsum_restarts_at_every_ray():
     np.testing.assert_allclose(rendering.segmented_cumsum(values, ids), [1, 3, 3, 7, 12, 6])
 
 
+def test_segmented_cumsum_gradient_is_the_within_segment_suffix_sum():
+    # The written-out VJP against the transpose of the sum as a matrix: entry (i, j)
+    # is 1 when j <= i in i's segment.
+    ids = jnp.asarray([0, 0, 0, 1, 3, 3, 3, 3, 5], jnp.int32)
+    same = np.asarray(ids)[:, None] == np.asarray(ids)[None, :]
+    matrix = jnp.asarray(same & np.tri(len(ids), dtype=bool), jnp.float32)
+    values = jax.random.normal(jax.random.PRNGKey(0), (len(ids),))
+    cotangent = jax.random.normal(jax.random.PRNGKey(1), (len(ids),))
+    out, vjp = jax.vjp(lambda v: rendering.segmented_cumsum(v, ids), values)
+    np.testing.assert_allclose(out, matrix @ values, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(vjp(cotangent)[0], matrix.T @ cotangent, rtol=1e-6, atol=1e-6)
+
+
 @pytest.mark.parametrize(
     "changes, flag",
     [
