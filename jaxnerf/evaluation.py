@@ -105,6 +105,8 @@ def evaluate(
     Each chunk of rays is split over every device (of every process, in a
     multi-process run, where all processes call this and process 0 writes).
     """
+    # The first line of the evaluation: a sweep times training up to it.
+    print(f"[eval {split_name}] step {step}: images of {config.data_dir}", flush=True)
     split = datasets.load_split(config, split_name)
     if min(split.height, split.width) < metrics.SSIM_WINDOW:
         raise ConfigError(

@@ -279,7 +279,8 @@ def test_without_base_or_data_dir_the_demo_preset_applies(tmp_path, monkeypatch)
     for name, value in config_lib.DEMO_PRESET.items():
         if name != "eval_at_end":
             assert getattr(run.config, name) == value, name
-    assert run.config.eval_at_end is False  # The sweep evaluates by itself.
+    # The sweep sets the evaluation: its --eval_max_images, at the end of training.
+    assert run.config.eval_at_end is True
 
 
 def _read_sweep_flagfile(path: pathlib.Path) -> dict[str, list[str]]:
@@ -624,7 +625,13 @@ def test_tiny_sweep_trains_evaluates_and_reports(finished_sweep, tiny_inputs):
     for run in plan.runs:
         # run.flags carried the resolved config to train exactly.
         assert Config.load(run.run_dir / "config.json") == run.config
-        assert (run.run_dir / "train.log").is_file() and (run.run_dir / "eval.log").is_file()
+        # One process trained and evaluated each run; the status splits its time.
+        log = (run.run_dir / "train.log").read_text()
+        commands = [line for line in log.splitlines() if line.startswith("# ") and " $ " in line]
+        assert len(commands) == 1 and "[eval test] step 10: mean PSNR" in log, log
+        assert not (run.run_dir / "eval.log").exists()
+        status = json.loads((run.run_dir / sweep.STATUS_FILE).read_text())
+        assert status["train_seconds"] > 0 and status["eval_seconds"] > 0
 
 
 def test_rerunning_a_finished_sweep_trains_nothing(finished_sweep, tiny_inputs):
@@ -676,9 +683,10 @@ def test_without_matplotlib_the_tables_are_still_written(
 
 
 def test_a_sweep_stopped_by_sigterm_leaves_its_runs_resumable(tiny_inputs, tmp_path):
-    """A real SIGTERM to a sweep training its two runs in parallel: both trainers save
-    and stop, the sweep exits with 130 and records neither run as trained, so that the
-    next sweep resumes both from their checkpoints. (That a resumed sweep gives the
+    """A real SIGTERM to a sweep training its two runs in parallel: the trainers save
+    and stop, the sweep exits with 130 and records no stopped run as trained, so that
+    the next sweep resumes them from their checkpoints (a run may finish training and
+    its evaluation before the signal reaches it; not both do). (That a resumed sweep gives the
     uninterrupted tables is test_a_killed_sweep_resumes_to_the_same_results; that a
     trainer resumed after SIGTERM equals an uninterrupted one, test_faults'. Serial and
     parallel sweeps share the runner: --parallel only sizes its thread pool.)"""
@@ -709,13 +717,15 @@ def test_a_sweep_stopped_by_sigterm_leaves_its_runs_resumable(tiny_inputs, tmp_p
     finally:
         proc.kill()
     assert proc.returncode == 130, output
-    assert output.count("stopped; re-run the sweep to resume it") == 2, output
-    assert [row["finished"] for row in _read_csv(sweep_dir / "results.csv")] == ["no", "no"]
+    finished = [row["finished"] == "yes" for row in _read_csv(sweep_dir / "results.csv")]
+    assert output.count("stopped; re-run the sweep to resume it") == finished.count(False), output
     trained = []
-    for run in _plan(sweep_dir, tiny_inputs).runs:
+    for run, done in zip(_plan(sweep_dir, tiny_inputs).runs, finished, strict=True):
         saved = [int(p.name) for p in (run.run_dir / "checkpoints").iterdir() if p.name.isdigit()]
         trained.append(json.loads((run.run_dir / sweep.STATUS_FILE).read_text())["trained"])
-        # A trainer stopped by the signal saved the step it was at; one that finished its
-        # 10 steps before the signal reached it is recorded as trained.
-        assert max(saved) == 10 if trained[-1] else max(saved) >= 5, (saved, output)
+        # A trainer stopped by the signal saved the step it was at. One that trained its
+        # 10 steps and evaluated them before the signal reached it is done (trained and
+        # finished); one stopped while evaluating is not recorded as trained.
+        assert trained[-1] == done, output
+        assert max(saved) == 10 if done else max(saved) >= 5, (saved, output)
     assert not all(trained), output

@@ -31,12 +31,14 @@ left out too, so a jaxnerf version that adds fields keeps the runs' names; a run
 saved config.json differs from its config anyway (a changed default) is reported, not
 reused.
 
-Each run runs as subprocesses: `python -m jaxnerf.train --flagfile=<run>/run.flags`
+Each run runs as one subprocess, `python -m jaxnerf.train --flagfile=<run>/run.flags`
 (run.flags lists every field of the resolved config, so the run can be repeated by hand),
-then `python -m jaxnerf.eval --train_dir=<run> --max_images=N`. Their output goes to
-train.log and eval.log in the run folder. Children get JAX_COMPILATION_CACHE_DIR=
-<sweep_dir>/jax_cache unless it is set, so the evaluations of a setting's seeds share
-one compile, which on CPU is a good part of a short run.
+which trains and then evaluates (--eval_at_end, --eval_max_images=N), its output in
+train.log; the sweep times training up to the evaluation's first line. A run whose
+training an earlier sweep finished is evaluated alone, `python -m jaxnerf.eval
+--train_dir=<run> --max_images=N` (output in eval.log). Children get
+JAX_COMPILATION_CACHE_DIR=<sweep_dir>/jax_cache unless it is set, so the runs of a
+setting's seeds share their compiles, which on CPU are a good part of a short run.
 
 Skipping and resuming. A run is finished when eval_test_<max_steps>/metrics.json exists
 and sweep_run.json records that it was made with this --eval_max_images. Re-running the

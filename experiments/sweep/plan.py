@@ -162,7 +162,7 @@ def _common_values(
     common.pop("data_dir", None)
     if scene_dir is not None:
         common["data_dir"] = str(scene_dir)
-    common.update(eval_at_end=False, eval_max_images=eval_max_images)
+    common.update(eval_at_end=True, eval_max_images=eval_max_images)
     return common
 
 

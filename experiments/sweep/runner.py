@@ -151,15 +151,20 @@ class Sweeper:
                 return "busy"
             status = read_status(run)
             status.update(name=run.name, config_hash=run.config_hash)
+            which = f"the first {max_images}" if max_images else "all"
+            # Unrecorded until it is done: metrics.json may be replaced by then.
+            status.pop("eval_max_images", None)
             if not status.get("trained"):
                 flagfile = write_run_flags(run)
                 checkpoints = run.run_dir / "checkpoints"
                 resuming = checkpoints.is_dir() and any(checkpoints.iterdir())
                 log = run.run_dir / "train.log"
                 how = "resuming training from its checkpoint" if resuming else "training"
-                self.say(index, run, f"{how} (log: {log})")
-                # The sweep compares the hashed fields itself (config_conflict); the
-                # others may change between sweeps, as NOT_HASHED says.
+                self.say(index, run, f"{how}, then evaluating on {which} test images (log: {log})")
+                # One process trains and evaluates (run.flags sets --eval_at_end), which
+                # saves the evaluation a process start, a restore and its compiles. The
+                # sweep compares the hashed fields itself (config_conflict); the others
+                # may change between sweeps, as NOT_HASHED says.
                 command = [
                     sys.executable,
                     "-m",
@@ -167,37 +172,39 @@ class Sweeper:
                     f"--flagfile={flagfile}",
                     "--allow_config_change",
                 ]
-                returncode, seconds = self._call(index, run, command, log, lock.fd)
+                returncode, seconds, eval_seconds = self._call(index, run, command, log, lock.fd)
                 # Every attempt counts towards the run's train time, a stopped one too.
                 status["train_seconds"] = status.get("train_seconds", 0.0) + seconds
                 status["trained"] = returncode == 0
+                if returncode == 0:
+                    status.update(eval_seconds=eval_seconds, eval_max_images=max_images)
                 write_json(run.run_dir / STATUS_FILE, status)
                 if returncode != 0:
                     return self._failed(index, run, returncode, log)
-            # Unrecorded until it is done: metrics.json may be replaced by then.
-            status.pop("eval_max_images", None)
-            write_json(run.run_dir / STATUS_FILE, status)
-            log = run.run_dir / "eval.log"
-            which = f"the first {max_images}" if max_images else "all"
-            self.say(index, run, f"evaluating on {which} test images")
-            command = [
-                sys.executable,
-                "-m",
-                "jaxnerf.eval",
-                f"--train_dir={run.run_dir}",
-                f"--data_dir={run.config.data_dir}",
-                f"--max_images={self.plan.eval_max_images}",
-            ]
-            returncode, seconds = self._call(index, run, command, log, lock.fd)
-            if returncode != 0:
-                if not self.stop.is_set():
-                    # Train again next time: on a complete run that is a quick no-op, and
-                    # it restores a checkpoint the evaluation may have found missing.
-                    status["trained"] = False
-                    write_json(run.run_dir / STATUS_FILE, status)
-                return self._failed(index, run, returncode, log)
-            status.update(eval_seconds=seconds, eval_max_images=max_images)
-            write_json(run.run_dir / STATUS_FILE, status)
+            else:
+                # Trained by an earlier sweep whose evaluation did not finish.
+                write_json(run.run_dir / STATUS_FILE, status)
+                log = run.run_dir / "eval.log"
+                self.say(index, run, f"evaluating on {which} test images")
+                command = [
+                    sys.executable,
+                    "-m",
+                    "jaxnerf.eval",
+                    f"--train_dir={run.run_dir}",
+                    f"--data_dir={run.config.data_dir}",
+                    f"--max_images={max_images}",
+                ]
+                returncode, before, after = self._call(index, run, command, log, lock.fd)
+                if returncode != 0:
+                    if not self.stop.is_set():
+                        # Train again next time: on a complete run that is a quick no-op
+                        # before its evaluation, and it restores a checkpoint the
+                        # evaluation may have found missing.
+                        status["trained"] = False
+                        write_json(run.run_dir / STATUS_FILE, status)
+                    return self._failed(index, run, returncode, log)
+                status.update(eval_seconds=before + after, eval_max_images=max_images)
+                write_json(run.run_dir / STATUS_FILE, status)
         metrics = read_eval(run)
         if metrics is None or not is_finished(run, max_images):
             self.say(index, run, f"failed: the evaluation wrote no {run.metrics_path}")
@@ -221,9 +228,11 @@ class Sweeper:
 
     def _call(
         self, index: int, run: Run, command: list[str], log_path: pathlib.Path, lock_fd: int
-    ) -> tuple[int, float]:
-        """Runs a child with its output in log_path; returns (exit code, seconds)."""
+    ) -> tuple[int, float, float]:
+        """Runs a child with its output in log_path; returns (exit code, seconds before
+        its first evaluation line, seconds from that line on: 0 without one)."""
         start = time.monotonic()
+        eval_start = None
         with open(log_path, "a") as log:
             stamp = datetime.datetime.now().isoformat(timespec="seconds")
             log.write(f"# {stamp} $ {shlex.join(command)}\n")
@@ -232,7 +241,7 @@ class Sweeper:
                 # Checked under the lock the signal handler takes, so no child starts
                 # unseen after a stop request.
                 if self.stop.is_set():
-                    return 130, 0.0
+                    return 130, 0.0, 0.0
                 proc = subprocess.Popen(
                     command,
                     stdout=subprocess.PIPE,
@@ -248,10 +257,15 @@ class Sweeper:
                 for line in proc.stdout:
                     log.write(line)
                     log.flush()
+                    if line.startswith("[eval") and eval_start is None:
+                        eval_start = time.monotonic()
                     if line.startswith(("step ", "[eval")):
                         self.say(index, run, line.rstrip())
                 returncode = proc.wait()
             finally:
                 with self._live_lock:
                     self._live.discard(proc)
-        return returncode, time.monotonic() - start
+        end = time.monotonic()
+        if eval_start is None:
+            return returncode, end - start, 0.0
+        return returncode, eval_start - start, end - eval_start
