@@ -22,7 +22,8 @@ class TrainingError(JaxNerfError):
 
 
 def run_main(main, argv) -> None:
-    """Runs an app's main, turning JaxNerfError into a message and exit code 2.
+    """Runs an app's main, turning JaxNerfError into a message and exit code 2, and
+    Ctrl-C into a message and exit code 130 (no traceback for either).
 
     Every app takes flags only: words left over after absl's parsing are refused here.
     """
@@ -35,3 +36,8 @@ def run_main(main, argv) -> None:
     except JaxNerfError as e:
         print(f"jaxnerf: error: {e}", file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:
+        # Ctrl-C outside training's own handler (evaluating, rendering, reading data):
+        # what is written stays written; the shell's convention for SIGINT is 130.
+        print("jaxnerf: interrupted (Ctrl-C); files written so far are kept.", file=sys.stderr)
+        sys.exit(130)

@@ -72,3 +72,17 @@ def test_every_app_refuses_words_that_are_not_flags(capsys):
     assert stopped.value.code == 2 and not called
     err = capsys.readouterr().err
     assert "Unexpected arguments ['runs/lego']; flags look like --name=value." in err
+
+
+def test_ctrl_c_outside_training_exits_130_without_a_traceback(capsys):
+    from jaxnerf.errors import run_main
+
+    def interrupted(argv):
+        raise KeyboardInterrupt
+
+    with pytest.raises(SystemExit) as stopped:
+        run_main(interrupted, ["jaxnerf.eval"])
+    assert stopped.value.code == 130
+    assert capsys.readouterr().err == (
+        "jaxnerf: interrupted (Ctrl-C); files written so far are kept.\n"
+    )
