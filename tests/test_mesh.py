@@ -191,13 +191,14 @@ def test_color_at_is_the_networks_colour_along_one_ray(tiny_run):
     params = state.params["fine"]
     points = jnp.linspace(-1.0, 1.0, 30)[:, None] * jnp.array([[0.3, 0.5, -0.2]])
     direction = jnp.array([0.6, 0.0, -0.8])
-    rgb = model.color_at(params, points, jnp.tile(direction, (30, 1)), cfg.for_compile())
+    color_at = jax.jit(model.color_at, static_argnums=3)
+    rgb = color_at(params, points, jnp.tile(direction, (30, 1)), cfg.for_compile())
     # The MLP's per-ray path: 30 samples of one ray, its direction encoded once.
     enc = encoding.positional_encoding(points, cfg.num_freqs_xyz, cfg.include_input)
     dirs = encoding.positional_encoding(direction[None], cfg.num_freqs_dir, cfg.include_input)
-    raw_rgb, _ = model.make_mlp(cfg).apply({"params": params}, enc[None], dirs)
+    raw_rgb, _ = jax.jit(model.make_mlp(cfg).apply)({"params": params}, enc[None], dirs)
     np.testing.assert_allclose(rgb, jax.nn.sigmoid(raw_rgb[0]), atol=1e-6)
-    other = model.color_at(params, points, jnp.tile(-direction, (30, 1)), cfg.for_compile())
+    other = color_at(params, points, jnp.tile(-direction, (30, 1)), cfg.for_compile())
     assert not np.allclose(rgb, other)  # The view direction matters.
 
 

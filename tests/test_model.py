@@ -41,8 +41,10 @@ def test_mlp_matches_plain_reference(tiny_config):
     dirs = rng.normal(size=(5, 3)).astype(np.float32)
     points_enc = encoding.positional_encoding(points, cfg.num_freqs_xyz)
     dirs_enc = encoding.positional_encoding(dirs, cfg.num_freqs_dir)
-    rgb, density = model.make_mlp(cfg).apply({"params": params}, points_enc, dirs_enc)
-    ref_rgb, ref_density = reference.mlp(params, points_enc, dirs_enc, cfg)
+    rgb, density = jax.jit(model.make_mlp(cfg).apply)({"params": params}, points_enc, dirs_enc)
+    ref_rgb, ref_density = jax.jit(reference.mlp, static_argnums=3)(
+        params, points_enc, dirs_enc, cfg
+    )
     np.testing.assert_allclose(rgb, ref_rgb, atol=1e-5)
     np.testing.assert_allclose(density, ref_density, atol=1e-5)
     assert params["trunk_2"]["kernel"].shape[0] == cfg.net_width + points_enc.shape[-1]
@@ -80,10 +82,10 @@ def test_dense_matmul_gradients_equal_autodiff_of_the_plain_product():
     def loss(matmul):
         return lambda x, k: jnp.sum(jnp.tanh(matmul(x, k)) * weights)
 
-    plain = jax.grad(loss(jnp.matmul), argnums=(0, 1))(x, kernel)
+    plain = jax.jit(jax.grad(loss(jnp.matmul), argnums=(0, 1)))(x, kernel)
     for dtype, tolerance in ((jnp.float32, 1e-4), (jnp.bfloat16, 3e-2)):
         matmul = functools.partial(model.dense_matmul, compute_dtype=dtype)
-        fast = jax.grad(loss(matmul), argnums=(0, 1))(x, kernel)
+        fast = jax.jit(jax.grad(loss(matmul), argnums=(0, 1)))(x, kernel)
         for got, want in zip(fast, plain, strict=True):
             assert got.dtype == jnp.float32
             scale = float(jnp.max(jnp.abs(want)))
@@ -98,7 +100,7 @@ def test_initial_parameters_are_glorot_uniform_like_flax_draws_them():
     params = model.init_params(jax.random.key(0), cfg)
     points = jnp.zeros((1, 1, encoding.encoded_size(3, cfg.num_freqs_xyz, True)))
     dirs = jnp.zeros((1, encoding.encoded_size(3, cfg.num_freqs_dir, True)))
-    flax_params = model.make_mlp(cfg).init(jax.random.key(0), points, dirs)["params"]
+    flax_params = jax.jit(model.make_mlp(cfg).init)(jax.random.key(0), points, dirs)["params"]
     for name in ("coarse", "fine"):
         assert jax.tree.structure(params[name]) == jax.tree.structure(flax_params)
         for ours, theirs in zip(

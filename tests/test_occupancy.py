@@ -254,11 +254,12 @@ def test_unvisited_cells_and_the_warm_up_count_as_occupied(tiny_config):
     )  # fmt: skip
     state = training.init_state(config)
     key = jax.random.key(0)
-    same = training.updated_grid(state.grid, state.params, jnp.asarray(3), key, config)
+    updated_grid = jax.jit(training.updated_grid, static_argnums=4)
+    same = updated_grid(state.grid, state.params, jnp.asarray(3), key, config)
     assert bool(jnp.all(same.density == grid_lib.UNVISITED))
-    warm = training.updated_grid(state.grid, state.params, jnp.asarray(4), key, config)
+    warm = updated_grid(state.grid, state.params, jnp.asarray(4), key, config)
     assert bool(jnp.all(warm.density >= 0)) and bool(jnp.all(warm.occupied))
-    after = training.updated_grid(warm, state.params, jnp.asarray(8), key, config)
+    after = updated_grid(warm, state.params, jnp.asarray(8), key, config)
     expected = grid_lib.occupied_cells(
         after.density, grid_lib.march_step(config.grid_bounds, config.march_steps),
         config.grid_threshold, False,
@@ -295,13 +296,13 @@ def test_packing_keeps_whole_rays_in_order():
     keep = jnp.asarray(
         [[1, 0, 1, 1], [0, 0, 0, 0], [1, 1, 0, 0], [1, 1, 1, 1], [0, 1, 0, 0]], bool
     )
-    pack = sampling.pack_samples(keep, 6)
+    pack = jax.jit(sampling.pack_samples, static_argnums=1)(keep, 6)
     # Rays 0 (3), 1 (0), 2 (2) fit in 6; ray 3 (4) does not, and then ray 4 neither.
     np.testing.assert_array_equal(pack.ray_fits, [True, True, True, False, False])
     np.testing.assert_array_equal(pack.ray_index, [0, 0, 0, 2, 2, 5])
     np.testing.assert_array_equal(pack.step_index, [0, 2, 3, 0, 1, 0])
     np.testing.assert_array_equal(pack.valid, [True] * 5 + [False])
-    per_ray = sampling.first_samples_per_ray(keep, 2)
+    per_ray = jax.jit(sampling.first_samples_per_ray, static_argnums=1)(keep, 2)
     np.testing.assert_array_equal(per_ray.ray_fits, [False, True, True, False, True])
     np.testing.assert_array_equal(
         per_ray.step_index.reshape(5, 2), [[0, 2], [0, 0], [0, 1], [0, 1], [1, 0]]
@@ -318,10 +319,11 @@ def test_thinning_partitions_each_rays_kept_steps_by_phase():
     cap = 7
     strides = np.maximum(1, -(-counts // cap))
     chosen_per_phase = []
+    thin_kept_steps = jax.jit(sampling.thin_kept_steps, static_argnums=1)
     for offset in range(int(strides.max())):
         # The phase draw that picks this offset on every ray that has it.
         phase = jnp.asarray(np.minimum((offset + 0.5) / strides, 0.999), jnp.float32)
-        chosen, stride = sampling.thin_kept_steps(keep, cap, phase)
+        chosen, stride = thin_kept_steps(keep, cap, phase)
         np.testing.assert_array_equal(stride, strides)
         chosen = np.asarray(chosen)
         assert not np.any(chosen & ~np.asarray(keep))
@@ -332,7 +334,7 @@ def test_thinning_partitions_each_rays_kept_steps_by_phase():
     np.testing.assert_array_equal(np.sum(chosen_per_phase, axis=0), np.asarray(keep))
     # Rays within the cap keep every step.
     within = counts <= cap
-    default, _ = sampling.thin_kept_steps(keep, cap, None)
+    default, _ = thin_kept_steps(keep, cap, None)
     np.testing.assert_array_equal(np.asarray(default)[within], np.asarray(keep)[within])
 
 
@@ -380,7 +382,9 @@ def test_thinned_march_of_a_constant_slab_keeps_its_opacity_on_average():
 def test_segmented_cumsum_restarts_at_every_ray():
     values = jnp.asarray([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
     ids = jnp.asarray([0, 0, 2, 2, 2, 3])
-    np.testing.assert_allclose(rendering.segmented_cumsum(values, ids), [1, 3, 3, 7, 12, 6])
+    np.testing.assert_allclose(
+        jax.jit(rendering.segmented_cumsum)(values, ids), [1, 3, 3, 7, 12, 6]
+    )
 
 
 def test_segmented_cumsum_gradient_is_the_within_segment_suffix_sum():
@@ -391,9 +395,15 @@ def test_segmented_cumsum_gradient_is_the_within_segment_suffix_sum():
     matrix = jnp.asarray(same & np.tri(len(ids), dtype=bool), jnp.float32)
     values = jax.random.normal(jax.random.PRNGKey(0), (len(ids),))
     cotangent = jax.random.normal(jax.random.PRNGKey(1), (len(ids),))
-    out, vjp = jax.vjp(lambda v: rendering.segmented_cumsum(v, ids), values)
+
+    @jax.jit  # One program: op by op, each of the scan's slices and pads compiles alone.
+    def sums_and_vjp(values, cotangent):
+        out, vjp = jax.vjp(lambda v: rendering.segmented_cumsum(v, ids), values)
+        return out, vjp(cotangent)[0]
+
+    out, gradient = sums_and_vjp(values, cotangent)
     np.testing.assert_allclose(out, matrix @ values, rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(vjp(cotangent)[0], matrix.T @ cotangent, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(gradient, matrix.T @ cotangent, rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize(

@@ -6,6 +6,8 @@ import pytest
 from jaxnerf import rendering
 
 T_VALS = jnp.linspace(0.0, 10.0, 101)[None, :]
+# One program per shape (op by op, every jnp operation compiles on its own).
+_volume_render = jax.jit(rendering.volume_render, static_argnums=4)
 
 
 def _slab(sigma, start, stop):
@@ -19,7 +21,7 @@ def test_constant_density_slab_opacity(sigma):
     # turn that into a world thickness of 6.
     directions = jnp.array([[0.0, 0.0, -2.0]])
     rgb = jnp.full((1, 101, 3), 0.3)
-    out = rendering.volume_render(rgb, _slab(sigma, 2.0, 5.0), T_VALS, directions, False)
+    out = _volume_render(rgb, _slab(sigma, 2.0, 5.0), T_VALS, directions, False)
     expected = 1.0 - np.exp(-sigma * 6.0)
     np.testing.assert_allclose(out.acc, [expected], rtol=1e-5)
     np.testing.assert_allclose(out.rgb, [[0.3 * expected] * 3], rtol=1e-5)
@@ -31,7 +33,7 @@ def test_opaque_wall_sets_depth_and_colour():
     rgb = jnp.broadcast_to(jnp.where(T_VALS[..., None] >= 4.0 - 1e-6, 1.0, 0.0), (1, 101, 3))
     rgb = rgb * jnp.array([0.2, 0.6, 0.9])
     directions = jnp.array([[1.0, 0.0, 0.0]])
-    out = rendering.volume_render(rgb, density, T_VALS, directions, True)
+    out = _volume_render(rgb, density, T_VALS, directions, True)
     np.testing.assert_allclose(out.acc, [1.0], atol=1e-6)
     np.testing.assert_allclose(out.depth, [4.0], atol=1e-4)
     np.testing.assert_allclose(out.disparity, [0.25], atol=1e-5)
@@ -43,8 +45,8 @@ def test_background_fills_the_transparent_part():
     t_vals = jnp.broadcast_to(T_VALS, (2, 101))
     rgb = jnp.full((2, 101, 3), 0.0)
     directions = jnp.array([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
-    white = rendering.volume_render(rgb, density, t_vals, directions, True)
-    black = rendering.volume_render(rgb, density, t_vals, directions, False)
+    white = _volume_render(rgb, density, t_vals, directions, True)
+    black = _volume_render(rgb, density, t_vals, directions, False)
     np.testing.assert_allclose(white.rgb[0], [1, 1, 1])
     np.testing.assert_allclose(black.rgb[0], [0, 0, 0])
     # A black half-transparent slab on white shows the white through it: 1 - acc.

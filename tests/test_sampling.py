@@ -49,7 +49,7 @@ def test_importance_samples_follow_a_known_piecewise_constant_pdf():
 def test_deterministic_importance_samples_are_the_inverse_cdf():
     bins = jnp.array([[0.0, 1.0, 2.0]])
     weights = jnp.array([[1.0, 3.0]])
-    samples = np.asarray(sampling.sample_pdf(None, bins, weights, 5))[0]
+    samples = np.asarray(jax.jit(sampling.sample_pdf, static_argnums=3)(None, bins, weights, 5))[0]
     # CDF is 0.25 at 1; inverse at u = 0, .25, .5, .75, 1 (tiny eps in the weights).
     np.testing.assert_allclose(samples, [0.0, 1.0, 4 / 3, 5 / 3, 2.0], atol=1e-4)
 
@@ -57,8 +57,9 @@ def test_deterministic_importance_samples_are_the_inverse_cdf():
 def test_all_zero_weights_give_finite_uniform_samples():
     bins = jnp.broadcast_to(jnp.linspace(2.0, 6.0, 9), (4, 9))
     weights = jnp.zeros((4, 8))
+    sample_pdf = jax.jit(sampling.sample_pdf, static_argnums=3)
     for uniform in (jax.random.uniform(jax.random.key(2), (4, 1000)), None):
-        s = np.asarray(sampling.sample_pdf(uniform, bins, weights, 1000))
+        s = np.asarray(sample_pdf(uniform, bins, weights, 1000))
         assert np.all(np.isfinite(s)) and s.min() >= 2.0 and s.max() <= 6.0
         assert abs(s.mean() - 4.0) < 0.1
 
@@ -67,7 +68,7 @@ def test_fine_samples_are_sorted_merged_and_gradient_free():
     coarse = sampling.stratified_samples(None, 2.0, 6.0, 8, 3)
     weights = jax.random.uniform(jax.random.key(3), (3, 8))
     uniform = jax.random.uniform(jax.random.key(4), (3, 16))
-    fine = sampling.fine_samples(uniform, coarse, weights, 16)
+    fine = jax.jit(sampling.fine_samples, static_argnums=3)(uniform, coarse, weights, 16)
     assert fine.shape == (3, 24)
     assert np.all(np.diff(np.asarray(fine), axis=-1) >= 0)
     for c in np.asarray(coarse[0]):
@@ -76,15 +77,16 @@ def test_fine_samples_are_sorted_merged_and_gradient_free():
     def total(w):
         return jnp.sum(sampling.fine_samples(uniform, coarse, w, 16))
 
-    np.testing.assert_array_equal(jax.grad(total)(weights), 0.0)
+    np.testing.assert_array_equal(jax.jit(jax.grad(total))(weights), 0.0)
 
 
 def test_kept_rank_counts_the_kept_steps_before_each_step():
     # Against numpy's running sum, on march-sized rows (385 steps, odd) and on a row
     # of one step; unkept steps carry the rank of the last kept one before them.
     rng = np.random.default_rng(0)
+    kept_rank = jax.jit(sampling.kept_rank)  # One program per shape, not one per op.
     for shape in [(7, 385), (3, 1)]:
         keep = rng.random(shape) < 0.3
         np.testing.assert_array_equal(
-            np.asarray(sampling.kept_rank(jnp.asarray(keep))), np.cumsum(keep, axis=-1) - 1
+            np.asarray(kept_rank(jnp.asarray(keep))), np.cumsum(keep, axis=-1) - 1
         )
