@@ -21,14 +21,30 @@ class TrainingError(JaxNerfError):
     """Training cannot go on (e.g. the loss became non-finite)."""
 
 
+class StopSignal(BaseException):
+    """SIGTERM outside training's own handler, raised where the app is, as Ctrl-C is."""
+
+    def __init__(self, name: str):
+        super().__init__(name)
+        self.name = name
+
+
+def _raise_stop_signal(signum, frame):
+    import signal
+
+    raise StopSignal(signal.Signals(signum).name)
+
+
 def run_main(main, argv) -> None:
     """Runs an app's main, turning JaxNerfError into a message and exit code 2, and
-    Ctrl-C into a message and exit code 130 (no traceback for either).
+    Ctrl-C or SIGTERM into a message and exit code 130 (no traceback for either).
 
     Every app takes flags only: words left over after absl's parsing are refused here.
     """
+    import signal
     import sys
 
+    previous = signal.signal(signal.SIGTERM, _raise_stop_signal)
     try:
         if len(argv) > 1:
             raise ConfigError(f"Unexpected arguments {argv[1:]}; flags look like --name=value.")
@@ -36,8 +52,11 @@ def run_main(main, argv) -> None:
     except JaxNerfError as e:
         print(f"jaxnerf: error: {e}", file=sys.stderr)
         sys.exit(2)
-    except KeyboardInterrupt:
-        # Ctrl-C outside training's own handler (evaluating, rendering, reading data):
-        # what is written stays written; the shell's convention for SIGINT is 130.
-        print("jaxnerf: interrupted (Ctrl-C); files written so far are kept.", file=sys.stderr)
+    except (KeyboardInterrupt, StopSignal) as e:
+        # Ctrl-C or SIGTERM outside training's own handler (evaluating, rendering,
+        # reading data): what is written stays written; 130 as for an interrupt.
+        name = e.name if isinstance(e, StopSignal) else "SIGINT"
+        print(f"jaxnerf: stopped by {name}; files written so far are kept.", file=sys.stderr)
         sys.exit(130)
+    finally:
+        signal.signal(signal.SIGTERM, previous)

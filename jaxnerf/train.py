@@ -671,6 +671,11 @@ def _loop(config, until_step, stop, checkpointer, store, central_rays, monitors,
             progress.leave_out(run.validate(state, step))
         if step % config.checkpoint_every == 0 or step == last_step:
             run.save(state)
+    # A signal during the last step is honoured too (the state is saved by now), so
+    # that --eval_at_end does not start an evaluation after a stop request.
+    if devices.any_process(stop.signal_name is not None):
+        stop.signal_name = stop.signal_name or "A stop signal to another process"
+        stop.exit(functools.partial(run.save, state))
     return state
 
 

@@ -2,8 +2,10 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -74,15 +76,20 @@ def test_every_app_refuses_words_that_are_not_flags(capsys):
     assert "Unexpected arguments ['runs/lego']; flags look like --name=value." in err
 
 
-def test_ctrl_c_outside_training_exits_130_without_a_traceback(capsys):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_stop_signal_outside_training_exits_130_without_a_traceback(capsys, signum):
     from jaxnerf.errors import run_main
 
-    def interrupted(argv):
-        raise KeyboardInterrupt
+    def signalled(argv):
+        os.kill(os.getpid(), signum)
+        time.sleep(10)  # Python runs the handler between bytecodes: well before this ends.
+        raise AssertionError("the signal did not stop the app")
 
+    handler_before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(SystemExit) as stopped:
-        run_main(interrupted, ["jaxnerf.eval"])
+        run_main(signalled, ["jaxnerf.eval"])
     assert stopped.value.code == 130
-    assert capsys.readouterr().err == (
-        "jaxnerf: interrupted (Ctrl-C); files written so far are kept.\n"
-    )
+    name = signal.Signals(signum).name
+    expected = f"jaxnerf: stopped by {name}; files written so far are kept.\n"
+    assert capsys.readouterr().err == expected
+    assert signal.getsignal(signal.SIGTERM) is handler_before

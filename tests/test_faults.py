@@ -211,6 +211,31 @@ def test_sigterm_saves_the_current_step_and_exits_130(cfg, tmp_path, capsys, mon
     assert signal.set_wakeup_fd(-1) == -1  # ...and so is the wakeup fd.
 
 
+def test_a_signal_during_the_last_step_stops_before_anything_after_training(
+    cfg, tmp_path, capsys, monkeypatch
+):
+    # The last step's checkpoint is the final one; what would follow training (the
+    # evaluation of --eval_at_end) must not start after the request to stop.
+    real_step = training.train_step
+    last = 4
+
+    def signal_in_the_last_step(state, *args):
+        if int(state.step) == last - 1:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_step(state, *args)
+
+    monkeypatch.setattr(train_lib.training, "train_step", signal_in_the_last_step)
+    run_cfg = dataclasses.replace(cfg, max_steps=last, train_dir=str(tmp_path))
+    with pytest.raises(SystemExit) as exited:
+        train_lib.train(run_cfg)
+    assert exited.value.code == 130
+    assert (
+        f"SIGTERM: nothing new to save; the newest checkpoint is step {last}."
+        in capsys.readouterr().out
+    )
+    assert checkpoints.Checkpointer(tmp_path).all_steps()[-1] == last
+
+
 def test_signal_while_nothing_is_unsaved_exits_at_once(cfg, tmp_path, start_trainer):
     run_dir = tmp_path / "run"
     flagfile = _write_flagfile(
