@@ -159,13 +159,10 @@ def test_flax_lpips_matches_the_numpy_lpips(converted):
     assert got.shape == (2,)
     assert min(want) > 1e-3  # Far from 0: the comparison means something.
     np.testing.assert_allclose(got, want, rtol=2e-4)
-    # One pair: a scalar, equal to its batched value; another pair of images too.
-    single = lpips.lpips(params, images[0], images[1])
+    # One pair: a scalar, equal to its batched value (and so to the reference's).
+    single = lpips.lpips(params, images[0], noisy[0].astype(np.float32))
     assert np.shape(single) == ()
-    np.testing.assert_allclose(
-        float(single), _reference_lpips(backbone, features, linear, images[0], images[1]),
-        rtol=2e-4,
-    )  # fmt: skip
+    np.testing.assert_allclose(float(single), want[0], rtol=2e-4)
 
 
 def test_lpips_is_zero_for_equal_images_and_symmetric(converted):
