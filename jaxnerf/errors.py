@@ -4,6 +4,9 @@ Pure functions assume valid input; the readers and the command-line edges raise
 these, and the apps turn them into a one-paragraph message and exit code 2.
 """
 
+import signal
+import sys
+
 
 class JaxNerfError(Exception):
     """A problem with the user's input, with a message saying what to do."""
@@ -30,8 +33,6 @@ class StopSignal(BaseException):
 
 
 def _raise_stop_signal(signum, frame):
-    import signal
-
     raise StopSignal(signal.Signals(signum).name)
 
 
@@ -41,9 +42,6 @@ def run_main(main, argv) -> None:
 
     Every app takes flags only: words left over after absl's parsing are refused here.
     """
-    import signal
-    import sys
-
     previous = signal.signal(signal.SIGTERM, _raise_stop_signal)
     try:
         if len(argv) > 1:

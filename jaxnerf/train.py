@@ -649,9 +649,7 @@ def _loop(config, until_step, stop, checkpointer, store, central_rays, monitors,
     compile_config = run.blank.attempt_config.for_compile()
     progress = _Progress(config, last_step, run.log, run.board)
     while step < last_step:
-        if devices.any_process(stop.signal_name is not None):
-            stop.signal_name = stop.signal_name or "A stop signal to another process"
-            stop.exit(functools.partial(run.save, state))
+        _honour_stop_request(stop, run, state)
         subset = central_rays if step < config.precrop_steps else None
         state, stats = training.train_step(
             state, all_rays, all_pixels, compile_config, layout, subset
@@ -673,10 +671,15 @@ def _loop(config, until_step, stop, checkpointer, store, central_rays, monitors,
             run.save(state)
     # A signal during the last step is honoured too (the state is saved by now), so
     # that --eval_at_end does not start an evaluation after a stop request.
+    _honour_stop_request(stop, run, state)
+    return state
+
+
+def _honour_stop_request(stop: _StopRequest, run: _Run, state: training.TrainState) -> None:
+    """Saves state and exits with 130 if any process was asked to stop (collective)."""
     if devices.any_process(stop.signal_name is not None):
         stop.signal_name = stop.signal_name or "A stop signal to another process"
         stop.exit(functools.partial(run.save, state))
-    return state
 
 
 def define_flags() -> None:
