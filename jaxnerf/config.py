@@ -76,6 +76,7 @@ _TRAIN_STEP_ONLY = (
     "density_noise",
     "grid_update_every",
     "grid_update_cells",
+    "grid_update_occupied_cells",
     "grid_warmup_steps",
     "grid_decay",
     "samples_per_ray",
@@ -129,6 +130,7 @@ _NON_NEGATIVE_FIELDS = (
     "blank_check_steps",
     "blank_restarts",
     "grid_update_cells",
+    "grid_update_occupied_cells",
     "grid_warmup_steps",
     "cull_samples_per_ray",
     "max_samples_per_ray",
@@ -200,6 +202,11 @@ class Config:
     grid_update_every: int = _field(16, "Training steps between occupancy grid updates.")
     grid_update_cells: int = _field(
         0, "Cells the density network visits per grid update (0: an eighth of the grid)."
+    )
+    grid_update_occupied_cells: int = _field(
+        0,
+        "Cells among the occupied ones each grid update visits besides those of "
+        "--grid_update_cells, so occupied cells are pruned sooner once empty.",
     )
     grid_warmup_steps: int = _field(
         256, "First steps in which every cell counts as occupied (cells never visited do too)."

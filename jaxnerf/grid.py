@@ -59,18 +59,25 @@ def march_step(box: Box, march_steps: int) -> float:
     return diagonal(box) / march_steps
 
 
-def cell_of(points: jnp.ndarray, box: Box, resolution: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+def cell_of(
+    coordinates: tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray], box: Box, resolution: int
+) -> tuple[jnp.ndarray, jnp.ndarray]:
     """The flat cell index (i * R^2 + j * R + k) of each point, and whether it is inside.
 
-    points: [..., 3] float32.
+    coordinates: the points' x, y and z, three float32 arrays [...] of one shape (not
+      one array [..., 3]: with 3 innermost, the millions of points of a march vectorise
+      poorly, 2x the time).
     Returns: index [...] int32 in [0, R^3) (points outside get the nearest cell's), and
       inside [...] bool.
     """
-    lo, hi = jnp.asarray(box[0], jnp.float32), jnp.asarray(box[1], jnp.float32)
-    unit = (points - lo) / (hi - lo)
-    inside = jnp.all((unit >= 0.0) & (unit <= 1.0), axis=-1)
-    ijk = jnp.clip(jnp.floor(unit * resolution).astype(jnp.int32), 0, resolution - 1)
-    index = (ijk[..., 0] * resolution + ijk[..., 1]) * resolution + ijk[..., 2]
+    lo, hi = np.asarray(box[0], np.float32), np.asarray(box[1], np.float32)
+    index = jnp.zeros(coordinates[0].shape, jnp.int32)
+    inside = jnp.ones(coordinates[0].shape, bool)
+    for axis, coordinate in enumerate(coordinates):
+        unit = (coordinate - lo[axis]) / (hi[axis] - lo[axis])
+        inside = inside & (unit >= 0.0) & (unit <= 1.0)
+        ijk = jnp.clip(jnp.floor(unit * resolution).astype(jnp.int32), 0, resolution - 1)
+        index = index * resolution + ijk
     return index, inside
 
 
@@ -97,6 +104,15 @@ def occupied_cells(
     return ~visited | (opacity > cut) | all_occupied
 
 
+def _scrambled(order: jnp.ndarray, num_cells: int) -> jnp.ndarray:
+    """Positions of the fixed scrambled cell order -> cells: [M] int32 -> [M] int32."""
+    if num_cells & (num_cells - 1) == 0:
+        # Odd multipliers permute Z / 2^n; uint32 products wrap modulo 2^32, a multiple of N.
+        scrambled = order.astype(jnp.uint32) * jnp.uint32(0x9E3779B1)
+        order = (scrambled % jnp.uint32(num_cells)).astype(jnp.int32)
+    return order
+
+
 def visit_order(update_index: jnp.ndarray, cells_per_update: int, num_cells: int) -> jnp.ndarray:
     """The cells visited by update number update_index: [cells_per_update] int32.
 
@@ -108,11 +124,25 @@ def visit_order(update_index: jnp.ndarray, cells_per_update: int, num_cells: int
     cycle = -(-num_cells // cells_per_update)
     start = (update_index % cycle) * cells_per_update
     order = (start + jnp.arange(cells_per_update, dtype=jnp.int32)) % num_cells
-    if num_cells & (num_cells - 1) == 0:
-        # Odd multipliers permute Z / 2^n; uint32 products wrap modulo 2^32, a multiple of N.
-        scrambled = order.astype(jnp.uint32) * jnp.uint32(0x9E3779B1)
-        order = (scrambled % jnp.uint32(num_cells)).astype(jnp.int32)
-    return order
+    return _scrambled(order, num_cells)
+
+
+def occupied_visits(candidates: jnp.ndarray, count: int, key: jax.Array) -> jnp.ndarray:
+    """Up to `count` distinct cells among the candidates, from a random place.
+
+    The scrambled cell order of visit_order is walked from a uniformly drawn position
+    and the first `count` candidate cells met are taken, so over updates every
+    candidate is picked about equally often, in spread-out places.
+
+    candidates: [N] bool (e.g. the occupied cells), flat in the order of cell_of.
+    Returns: [count] int32 cell indices; N in the slots left over when fewer than
+      `count` cells are candidates.
+    """
+    num_cells = candidates.size
+    start = jax.random.randint(key, (), 0, num_cells, dtype=jnp.int32)
+    walk = _scrambled((start + jnp.arange(num_cells, dtype=jnp.int32)) % num_cells, num_cells)
+    (index,) = jnp.nonzero(candidates[walk], size=count, fill_value=num_cells)
+    return jnp.where(index < num_cells, walk[jnp.minimum(index, num_cells - 1)], num_cells)
 
 
 def cell_points(
@@ -133,27 +163,44 @@ def update_grid(
     cells_per_update: int,
     box: Box,
     decay: float,
+    occupied: jnp.ndarray | None = None,
+    occupied_per_update: int = 0,
 ) -> jnp.ndarray:
-    """One grid update: the density network visits cells_per_update cells.
+    """One grid update: the density network visits cells_per_update cells of the
+    scrambled order (visit_order), and up to occupied_per_update other cells among
+    the occupied ones (occupied_visits), so that occupied cells are refreshed, and
+    pruned once empty, more often than the sweep of every cell comes round.
 
     Each visited cell is queried at one uniformly jittered point inside it and keeps
     max(decay * old, new) (the new density alone on its first visit).
 
     grid: [R, R, R] float32.
     density_fn: [M, 3] points -> [M] float32 densities (sigma >= 0), pure.
-    key: the randomness of this update (the jitter).
+    key: the randomness of this update (the jitter, and where the walk over the
+      occupied cells starts).
     update_index: scalar int32, which block of visit_order to visit.
+    occupied: [R, R, R] bool, the occupancy the visits of occupied cells pick from
+      (needed when occupied_per_update > 0).
     Returns: the updated [R, R, R] grid.
     """
     resolution = grid.shape[0]
     num_cells = grid.size
     cells = visit_order(update_index, min(cells_per_update, num_cells), num_cells)
+    if occupied_per_update > 0:
+        if occupied is None:
+            raise ValueError("occupied_per_update > 0 needs the occupancy to pick from.")
+        # Cells of this update's sweep are left out, so that no cell is visited twice.
+        candidates = occupied.reshape(-1).at[cells].set(False, unique_indices=True)
+        extra = occupied_visits(candidates, occupied_per_update, jax.random.fold_in(key, 1))
+        cells = jnp.concatenate([cells, extra])
     jitter = jax.random.uniform(key, (cells.shape[0], 3))
     density = density_fn(cell_points(cells, jitter, box, resolution))
     flat = grid.reshape(-1)
-    old = flat[cells]
+    old = flat[jnp.minimum(cells, num_cells - 1)]
     new = jnp.where(old < 0.0, density, jnp.maximum(decay * old, density))
-    return flat.at[cells].set(new, unique_indices=True).reshape(grid.shape)
+    # Slots past the last cell (no occupied cell left to pick) are dropped.
+    flat = flat.at[cells].set(new, mode="drop", unique_indices=occupied_per_update == 0)
+    return flat.reshape(grid.shape)
 
 
 def ray_box_interval(

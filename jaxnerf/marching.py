@@ -13,8 +13,9 @@ that budget, whatever the scene.
   With max_samples_per_ray, rays with more kept steps are thinned first
   (sampling.thin_kept_steps), a coarser quadrature of the same chord.
 - render_rounds: rendering in rounds of a fixed budget inside a lax.while_loop; each
-  round evaluates the next `window` kept steps of the rays still open, and a ray
-  closes once its transmittance falls below EARLY_STOP_TRANSMITTANCE.
+  round evaluates the kept steps of the next occupied block of `window` march steps
+  of the rays still open, and a ray closes once its transmittance falls below
+  EARLY_STOP_TRANSMITTANCE.
 
 The network reaches this module as a `field` function of packed samples, so nothing
 here knows about parameters (jaxnerf/model.py builds the field).
@@ -43,7 +44,7 @@ DensityField = Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray]
 # A ray stops being evaluated once this little light gets through (rendering only).
 EARLY_STOP_TRANSMITTANCE = 1e-4
 _STOP_OPTICAL_DEPTH = -math.log(EARLY_STOP_TRANSMITTANCE)
-# Kept steps of each open ray evaluated per rendering round.
+# March steps per block; a rendering round evaluates one block of each open ray.
 RENDER_WINDOW = 16
 # Samples evaluated per rendering round (fewer for small chunks).
 RENDER_ROUND_SAMPLES = 32768
@@ -83,7 +84,9 @@ def march(
     t_end = jnp.minimum(t_exit, config.far)
     step_t = step_length / jnp.linalg.norm(rays.directions, axis=-1)
     t_vals = sampling.march_distances(t_start, step_t, num_march_steps(config), jitter)
-    points = rays.origins[:, None, :] + t_vals[..., None] * rays.directions[:, None, :]
+    points = tuple(
+        rays.origins[:, axis, None] + t_vals * rays.directions[:, axis, None] for axis in range(3)
+    )
     cell, in_box = grid_lib.cell_of(points, box, resolution)
     keep = (t_vals < t_end[:, None]) & in_box & occupied.reshape(-1)[cell]
     return Marched(t_vals, keep, step_length)
@@ -229,22 +232,29 @@ def render_rounds(
 ) -> MarchedRender:
     """Deterministic rendering of rays [batch], in rounds with early ray termination.
 
-    Each round takes the next `window` kept steps of every open ray (one whose kept
-    steps are not exhausted and whose transmittance is still above
-    EARLY_STOP_TRANSMITTANCE), packs whole windows into round_samples slots (rays
-    that do not fit wait for a later round), evaluates them and composites them
-    behind what the ray has gathered so far. The loop ends when no ray is open; each
-    round advances at least the first open ray, so it ends.
+    The march is cut into blocks of `window` consecutive steps. Each round takes the
+    next block holding a kept step of every open ray (one with such blocks left and
+    a transmittance still above EARLY_STOP_TRANSMITTANCE), packs the kept steps of
+    whole blocks into round_samples slots (rays that do not fit wait for a later
+    round), evaluates them and composites them behind what the ray has gathered so
+    far. The loop ends when no ray is open; each round advances at least the first
+    open ray, so it ends. Only the blocks are ranked, not every march step: empty
+    blocks cost one test each.
     """
     batch = rays.origins.shape[0]
     marched = march(rays, occupied, config, None)
     num_steps = marched.keep.shape[1]
-    # Per ray, its kept step indices first (in march order): [batch, num_steps].
-    table = sampling.first_samples_per_ray(marched.keep, num_steps).step_index
-    table = table.reshape(batch, num_steps)
-    counts = jnp.sum(marched.keep, axis=-1, dtype=jnp.int32)
+    num_blocks = -(-num_steps // window)
+    padding = ((0, 0), (0, num_blocks * window - num_steps))
+    keep = jnp.pad(marched.keep, padding).reshape(batch, num_blocks, window)
+    t_vals = jnp.pad(marched.t_vals, padding).reshape(batch, num_blocks, window)
+    occupied_blocks = jnp.any(keep, axis=-1)
+    # Per ray, its blocks with kept steps first (in march order): [batch, num_blocks].
+    table = sampling.first_samples_per_ray(occupied_blocks, num_blocks).step_index
+    table = table.reshape(batch, num_blocks)
+    counts = jnp.sum(occupied_blocks, axis=-1, dtype=jnp.int32)
     budget = max(window, min(batch * window, round_samples))
-    offsets = jnp.arange(window, dtype=jnp.int32)
+    rows = jnp.arange(batch)
 
     def is_open(position, optical_depth):
         return (position < counts) & (optical_depth < _STOP_OPTICAL_DEPTH)
@@ -255,12 +265,12 @@ def render_rounds(
 
     def body(carry):
         position, optical_depth, rgb_sum, acc, depth_sum, num_samples = carry
-        slot = position[:, None] + offsets
-        in_window = is_open(position, optical_depth)[:, None] & (slot < counts[:, None])
+        open_rays = is_open(position, optical_depth)
+        block = table[rows, jnp.minimum(position, num_blocks - 1)]
+        in_window = open_rays[:, None] & keep[rows, block]
         pack = sampling.pack_samples(in_window, budget)
-        rows = jnp.minimum(pack.ray_index, batch - 1)
-        steps = table[rows, jnp.minimum(position[rows] + pack.step_index, num_steps - 1)]
-        t = marched.t_vals[rows, steps]
+        packed_rows = jnp.minimum(pack.ray_index, batch - 1)
+        t = t_vals[packed_rows, block[packed_rows], pack.step_index]
         rgb, raw_density = field(pack.ray_index, t)
         composite = rendering.composite_packed(
             rgb,
@@ -272,14 +282,14 @@ def render_rounds(
             batch,
             start_optical_depth=optical_depth,
         )
-        taken = jnp.where(pack.ray_fits, jnp.sum(in_window, axis=-1, dtype=jnp.int32), 0)
+        taken = open_rays & pack.ray_fits
         return (
             position + taken,
             composite.optical_depth,
             rgb_sum + composite.rgb,
             acc + composite.acc,
             depth_sum + composite.depth_sum,
-            num_samples + taken,
+            num_samples + jnp.where(taken, jnp.sum(in_window, axis=-1, dtype=jnp.int32), 0),
         )
 
     zeros = jnp.zeros((batch,), jnp.float32)

@@ -102,7 +102,8 @@ def updated_grid(
     grid: grid_lib.OccupancyGrid, params: Any, step: jnp.ndarray, key: jax.Array, config: Config
 ) -> grid_lib.OccupancyGrid:
     """The grid as step `step` sees it: updated (a visit of grid_cells_per_update cells
-    by the density network, then thresholded) when step is a multiple of
+    and of grid_update_occupied_cells occupied ones by the density network, then
+    thresholded) when step is a multiple of
     grid_update_every, else unchanged. All cells count as occupied before
     grid_warmup_steps. Traced; the update runs only on its steps (lax.cond).
     """
@@ -118,6 +119,8 @@ def updated_grid(
             grid_cells_per_update(config),
             box,
             config.grid_decay,
+            grid.occupied,
+            config.grid_update_occupied_cells,
         )
         warm = step < config.grid_warmup_steps
         occupied = grid_lib.occupied_cells(density, step_length, config.grid_threshold, warm)

@@ -82,6 +82,7 @@ def test_rendering_reads_none_of_the_train_step_only_fields(tiny_config, sampler
         base, batch_size=32, max_steps=7, lr_init=1.0, lr_final=0.5, lr_warmup_steps=3,
         lr_warmup_mult=0.5, lr_schedule="exponential_original", lr_decay_steps=5,
         adam_eps=0.1, seed=9, density_noise=2.0, grid_update_every=3, grid_update_cells=5,
+        grid_update_occupied_cells=6,
         grid_warmup_steps=4, grid_decay=0.5, samples_per_ray=3, cull_samples_per_ray=2,
         max_samples_per_ray=2, compaction="per_ray",
     )  # fmt: skip

@@ -276,6 +276,55 @@ def test_visit_order_covers_every_cell_once_per_cycle():
         assert set(visited.tolist()) == set(range(num_cells))
 
 
+def test_occupied_visits_pick_distinct_candidates_evenly():
+    pick = jax.jit(grid_lib.occupied_visits, static_argnums=1)
+    for num_cells in (512, 1000):  # Scrambled (a power of two) and plain order.
+        candidates = np.asarray(jax.random.bernoulli(jax.random.key(num_cells), 0.3, (num_cells,)))
+        chosen = set(np.flatnonzero(candidates).tolist())
+        cells = np.asarray(pick(jnp.asarray(candidates), 40, jax.random.key(1)))
+        assert len(set(cells.tolist())) == 40 and set(cells.tolist()) <= chosen
+        # More slots than candidates: every candidate once, the rest past the end.
+        cells = np.asarray(pick(jnp.asarray(candidates), len(chosen) + 7, jax.random.key(2)))
+        assert set(cells[: len(chosen)].tolist()) == chosen
+        assert np.all(cells[len(chosen) :] == num_cells)
+        # From random places: over updates every candidate is picked, about equally.
+        counts = np.zeros(num_cells, int)
+        for update in range(200):
+            cells = pick(jnp.asarray(candidates), 20, jax.random.key(update))
+            np.add.at(counts, np.asarray(cells), 1)
+        expected = 200 * 20 / len(chosen)
+        assert counts[~candidates].sum() == 0
+        assert expected / 3 < counts[candidates].min() and counts[candidates].max() < 3 * expected
+
+
+def test_grid_update_also_visits_occupied_cells_once_each():
+    resolution, num_cells = 8, 512
+    old = jax.random.uniform(jax.random.key(0), (resolution,) * 3, minval=1.0, maxval=2.0)
+    occupied = old > 1.5
+    update_grid = jax.jit(grid_lib.update_grid, static_argnums=(1, 4, 5, 6, 8))
+
+    def empty(points):
+        return jnp.zeros(points.shape[:1])
+
+    block = set(np.asarray(grid_lib.visit_order(jnp.asarray(3), 32, num_cells)).tolist())
+    occupied_flat = np.asarray(occupied).reshape(-1)
+    for extra in (64, num_cells):
+        new = update_grid(old, empty, jax.random.key(1), 3, 32, BOX, 0.9, occupied, extra)
+        changed = np.asarray(new != old).reshape(-1)
+        visited = set(np.flatnonzero(changed).tolist())
+        # The sweep's block, plus occupied cells outside it: `extra` of them, or all.
+        others = visited - block
+        assert block <= visited and all(occupied_flat[cell] for cell in others)
+        outside = {c for c in np.flatnonzero(occupied_flat).tolist() if c not in block}
+        assert len(others) == min(extra, len(outside))
+        # Each visited once: decayed once, not twice.
+        np.testing.assert_allclose(
+            np.asarray(new).reshape(-1)[changed], 0.9 * np.asarray(old).reshape(-1)[changed]
+        )
+    with pytest.raises(ValueError, match="occupancy"):
+        grid_lib.update_grid(old, empty, jax.random.key(1), 3, 32, BOX, 0.9, None, 8)
+
+
 def test_ray_box_interval_matches_a_brute_force_march():
     rays = _rays(64, seed=5)
     t_enter, t_exit = grid_lib.ray_box_interval(rays.origins, rays.directions, BOX)

@@ -35,8 +35,9 @@ def occupancy_scene(tmp_path_factory):
 @pytest.fixture(scope="module")
 def occupancy_config(tiny_config, occupancy_scene):
     # One config for every test (they stop early with until_step and share one
-    # compiled step): a grid update every 2 steps, real occupancy from step 8 on, and
-    # rays thinned to 16 samples (so kills, resumes and two devices cover the thinning).
+    # compiled step): a grid update every 2 steps (a quarter of the cells, and some
+    # occupied ones), real occupancy from step 8 on, and rays thinned to 16 samples
+    # (so kills, resumes and two devices cover the visits and the thinning).
     return dataclasses.replace(
         tiny_config,
         data_dir=str(occupancy_scene),
@@ -45,6 +46,7 @@ def occupancy_config(tiny_config, occupancy_scene):
         grid_resolution=16,
         grid_update_every=2,
         grid_update_cells=16**3 // 4,
+        grid_update_occupied_cells=16**3 // 8,
         grid_warmup_steps=8,
         march_steps=64,
         samples_per_ray=12,
