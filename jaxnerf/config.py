@@ -209,7 +209,9 @@ class Config:
         "--grid_update_cells, so occupied cells are pruned sooner once empty.",
     )
     grid_warmup_steps: int = _field(
-        256, "First steps in which every cell counts as occupied (cells never visited do too)."
+        256,
+        "First steps in which every cell counts as occupied; the grid's first update, "
+        "after them, visits every cell.",
     )
     grid_decay: float = _field(
         0.95, "Each visit keeps max(decay * old density, new density) in a cell."

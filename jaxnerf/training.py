@@ -98,35 +98,53 @@ def grid_cells_per_update(config: Config) -> int:
     return min(cells, config.grid_update_cells or max(1, cells // 8))
 
 
+def first_grid_update(config: Config) -> int:
+    """The step of the first grid update: the first multiple of grid_update_every at
+    or after grid_warmup_steps (updates inside the warm-up would change nothing)."""
+    every = config.grid_update_every
+    return -(-config.grid_warmup_steps // every) * every
+
+
 def updated_grid(
     grid: grid_lib.OccupancyGrid, params: Any, step: jnp.ndarray, key: jax.Array, config: Config
 ) -> grid_lib.OccupancyGrid:
-    """The grid as step `step` sees it: updated (a visit of grid_cells_per_update cells
-    and of grid_update_occupied_cells occupied ones by the density network, then
-    thresholded) when step is a multiple of
-    grid_update_every, else unchanged. All cells count as occupied before
-    grid_warmup_steps. Traced; the update runs only on its steps (lax.cond).
+    """The grid as step `step` sees it, then thresholded into occupancy.
+
+    Every cell counts as occupied until the first update (first_grid_update), at the
+    end of the warm-up, which visits every cell, so thresholding starts from a grid of
+    the whole box. Later updates, on the multiples of grid_update_every, visit
+    grid_cells_per_update cells of the sweep and grid_update_occupied_cells occupied
+    ones. Other steps leave the grid unchanged. Traced; the updates run only on
+    their steps (lax.switch).
     """
     box = config.grid_bounds
     step_length = grid_lib.march_step(box, config.march_steps)
 
-    def update(grid: grid_lib.OccupancyGrid) -> grid_lib.OccupancyGrid:
+    def visit(grid: grid_lib.OccupancyGrid, cells: int, occupied_cells: int):
         density = grid_lib.update_grid(
             grid.density,
             lambda points: model.density_at(params["field"], points, config),
             key,
             step // config.grid_update_every,
-            grid_cells_per_update(config),
+            cells,
             box,
             config.grid_decay,
             grid.occupied,
-            config.grid_update_occupied_cells,
+            occupied_cells,
         )
-        warm = step < config.grid_warmup_steps
-        occupied = grid_lib.occupied_cells(density, step_length, config.grid_threshold, warm)
+        occupied = grid_lib.occupied_cells(density, step_length, config.grid_threshold, False)
         return grid_lib.OccupancyGrid(density, occupied.reshape(density.shape))
 
-    return jax.lax.cond(step % config.grid_update_every == 0, update, lambda g: g, grid)
+    def whole(grid: grid_lib.OccupancyGrid) -> grid_lib.OccupancyGrid:
+        return visit(grid, config.grid_resolution**3, 0)
+
+    def sweep(grid: grid_lib.OccupancyGrid) -> grid_lib.OccupancyGrid:
+        return visit(grid, grid_cells_per_update(config), config.grid_update_occupied_cells)
+
+    first = first_grid_update(config)
+    on_update = (step % config.grid_update_every == 0) & (step >= first)
+    branch = jnp.where(on_update, jnp.where(step == first, 1, 2), 0)
+    return jax.lax.switch(branch, [lambda g: g, whole, sweep], grid)
 
 
 def step_key(config: Config, step: jnp.ndarray) -> jax.Array:

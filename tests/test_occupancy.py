@@ -2,6 +2,7 @@
 dense quadrature and closed forms."""
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -246,25 +247,36 @@ def test_unvisited_cells_and_the_warm_up_count_as_occupied(tiny_config):
     assert not bool(occupied[0]) and bool(jnp.all(occupied[1:]))
     assert bool(jnp.all(grid_lib.occupied_cells(jnp.zeros((8, 8, 8)), 0.01, 0.01, True)))
 
-    # updated_grid: the network visits cells on update steps only; all cells stay
-    # occupied through the warm-up, whatever the network says.
+    # updated_grid: no update inside the warm-up (every cell stays occupied, whatever
+    # the network says); the first, at its end, visits every cell; later ones on
+    # the update steps only, the sweep's share of the cells.
     config = dataclasses.replace(
         tiny_config, sampler="occupancy", grid_resolution=8, grid_update_every=4,
-        grid_update_cells=8**3, grid_warmup_steps=8,
+        grid_update_cells=8**3 // 4, grid_warmup_steps=7,
     )  # fmt: skip
+    assert training.first_grid_update(config) == 8
     state = training.init_state(config)
     key = jax.random.key(0)
     updated_grid = jax.jit(training.updated_grid, static_argnums=4)
-    same = updated_grid(state.grid, state.params, jnp.asarray(3), key, config)
-    assert bool(jnp.all(same.density == grid_lib.UNVISITED))
-    warm = updated_grid(state.grid, state.params, jnp.asarray(4), key, config)
-    assert bool(jnp.all(warm.density >= 0)) and bool(jnp.all(warm.occupied))
-    after = updated_grid(warm, state.params, jnp.asarray(8), key, config)
-    expected = grid_lib.occupied_cells(
-        after.density, grid_lib.march_step(config.grid_bounds, config.march_steps),
-        config.grid_threshold, False,
-    )  # fmt: skip
-    np.testing.assert_array_equal(after.occupied.reshape(-1), expected)
+    threshold = functools.partial(
+        grid_lib.occupied_cells,
+        step_size=grid_lib.march_step(config.grid_bounds, config.march_steps),
+        threshold=config.grid_threshold,
+        all_occupied=False,
+    )
+    for step in (3, 4):
+        same = updated_grid(state.grid, state.params, jnp.asarray(step), key, config)
+        assert bool(jnp.all(same.density == grid_lib.UNVISITED)) and bool(jnp.all(same.occupied))
+    first = updated_grid(state.grid, state.params, jnp.asarray(8), key, config)
+    assert bool(jnp.all(first.density >= 0))
+    np.testing.assert_array_equal(first.occupied.reshape(-1), threshold(first.density))
+    assert not bool(jnp.all(first.occupied))  # The untrained network leaves cells empty.
+    unchanged = updated_grid(first, state.params, jnp.asarray(9), key, config)
+    assert all(jax.tree.leaves(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), unchanged, first)))
+    later = updated_grid(first, state.params, jnp.asarray(12), key, config)
+    changed = int(jnp.sum(later.density != first.density))
+    assert 0 < changed <= config.grid_update_cells
+    np.testing.assert_array_equal(later.occupied.reshape(-1), threshold(later.density))
 
 
 def test_visit_order_covers_every_cell_once_per_cycle():
