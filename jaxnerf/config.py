@@ -558,20 +558,22 @@ class Config:
         return cls(**values)
 
 
-# The built-in scene's preset: the README's first command, about 4.5 minutes on 2 CPU
-# cores with the occupancy sampler (27.1 dB; the hierarchical sampler's demo,
-# experiments/demo_hierarchical.flags, reached 22.3 dB in 5.6 minutes).
+# The built-in scene's preset: the README's first command, 7 min 21 s on the slower
+# 2-core CPU with its evaluation (28.94 dB on the 16 test views; the hierarchical
+# sampler's demo, experiments/demo_hierarchical.flags, reached 22.3 dB in 5.6 minutes).
 # experiments/demo.flags holds the same values (a test keeps them equal).
 DEMO_PRESET: dict[str, Any] = {
     "sampler": "occupancy",
-    "grid_update_cells": 524288,
+    "grid_update_every": 32,
+    "grid_update_cells": 65536,
+    "grid_update_occupied_cells": 65536,
     "grid_warmup_steps": 128,
     "grid_decay": 0.6,
     "march_steps": 384,
     "samples_per_ray": 7,
     "max_samples_per_ray": 24,
     "random_background": True,
-    "batch_size": 2048,
+    "batch_size": 1024,
     "net_depth": 4,
     "net_width": 128,
     "skip_layer": 2,
@@ -579,7 +581,7 @@ DEMO_PRESET: dict[str, Any] = {
     "lr_init": 2e-3,
     "lr_final": 1e-4,
     "lr_warmup_steps": 50,
-    "max_steps": 1500,
+    "max_steps": 2000,
     "print_every": 100,
     "checkpoint_every": 500,
     "near": 2.0,

@@ -587,3 +587,23 @@ def test_check_reports_the_grid_box(tmp_path):
     assert "warning" not in summary
     inside = check.check_scene(dataclasses.replace(config, grid_box="10"))
     assert "cameras are inside the occupancy grid's box" in inside
+
+
+def test_step_variants_change_only_the_named_fields_with_their_types():
+    from experiments import step_variants
+
+    base = Config(sampler="occupancy")
+    variant = step_variants.variant_config(
+        base, "grid_update_cells=65536,grid_decay=0.5,random_background=true"
+    )
+    assert variant.grid_update_cells == 65536 and isinstance(variant.grid_update_cells, int)
+    assert variant.grid_decay == 0.5 and variant.random_background is True
+    restored = dataclasses.replace(
+        variant,
+        grid_update_cells=base.grid_update_cells,
+        grid_decay=base.grid_decay,
+        random_background=base.random_background,
+    )
+    assert restored == base
+    with pytest.raises(ConfigError, match="grid_cells"):
+        step_variants.variant_config(base, "grid_cells=3")
