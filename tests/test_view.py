@@ -260,15 +260,16 @@ def _check_the_page_shows(browser: _Chromium, want: np.ndarray) -> np.ndarray:
     height, width = want.shape[:2]
     _hide_notifications(browser)
     assert abs(canvas[2] / canvas[3] - width / height) < 0.05
-    deadline, error = time.monotonic() + 20, np.inf
+    # Until the page settles: a screenshot can catch a frame that is still changing.
+    deadline, error, shift = time.monotonic() + 20, np.inf, np.full(3, np.inf)
     while time.monotonic() < deadline:
         shot = _canvas_samples(browser.screenshot(), canvas, height, width)
         error = np.median(np.abs(shot - want))
-        if error < 0.03:
+        shift = np.median((shot - want).reshape(-1, 3), axis=0)
+        if error < 0.03 and np.abs(shift).max() < 0.02:
             break
         time.sleep(0.3)
     assert error < 0.03, error
-    shift = np.median((shot - want).reshape(-1, 3), axis=0)
     assert np.abs(shift).max() < 0.02, shift  # No colour is off.
     # Pixel by pixel, against the JPEG the viewer sends (encoded as viser encodes it
     # without OpenCV): its chroma, kept at half resolution, is off by more than 0.06
