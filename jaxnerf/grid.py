@@ -81,18 +81,15 @@ def cell_of(
     return index, inside
 
 
-def occupied_cells(
-    grid: jnp.ndarray, step_size: float, threshold: float, all_occupied: jnp.ndarray | bool
-) -> jnp.ndarray:
+def occupied_cells(grid: jnp.ndarray, step_size: float, threshold: float) -> jnp.ndarray:
     """Thresholds the grid into occupancy.
 
     A visited cell is occupied when the opacity of one march step through it,
     1 - exp(-sigma step_size), exceeds min(threshold, the mean of that opacity over the
     visited cells): a grid whose densities are all small keeps its densest cells.
-    Unvisited cells are occupied, and so is everything while all_occupied (warm-up).
+    Unvisited cells are occupied (the warm-up keeps init_grid's all-occupied grid).
 
     grid: [R, R, R] float32 (init_grid / update_grid).
-    all_occupied: scalar bool (may be traced).
     Returns: [R^3] bool, flat in the order of cell_of.
     """
     flat = grid.reshape(-1)
@@ -101,7 +98,7 @@ def occupied_cells(
     count = jnp.maximum(jnp.sum(visited), 1)
     mean = jnp.sum(jnp.where(visited, opacity, 0.0)) / count
     cut = jnp.minimum(threshold, mean)
-    return ~visited | (opacity > cut) | all_occupied
+    return ~visited | (opacity > cut)
 
 
 def _scrambled(order: jnp.ndarray, num_cells: int) -> jnp.ndarray:

@@ -132,7 +132,7 @@ def updated_grid(
             grid.occupied,
             occupied_cells,
         )
-        occupied = grid_lib.occupied_cells(density, step_length, config.grid_threshold, False)
+        occupied = grid_lib.occupied_cells(density, step_length, config.grid_threshold)
         return grid_lib.OccupancyGrid(density, occupied.reshape(density.shape))
 
     def whole(grid: grid_lib.OccupancyGrid) -> grid_lib.OccupancyGrid:

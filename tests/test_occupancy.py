@@ -207,7 +207,7 @@ def test_grid_update_marks_the_cells_of_a_known_density_field():
         )
     assert bool(jnp.all(grid >= 0))  # Every cell visited.
     step = grid_lib.march_step(BOX, 256)
-    occupied = grid_lib.occupied_cells(grid, step, 0.01, False)
+    occupied = grid_lib.occupied_cells(grid, step, 0.01)
     occupied = np.asarray(occupied).reshape((resolution,) * 3)
     # Cell corners' distances from the centre decide which cells must be in or out.
     edges = np.linspace(-1, 1, resolution + 1)
@@ -235,7 +235,7 @@ def test_grid_update_marks_the_cells_of_a_known_density_field():
     np.testing.assert_allclose(np.asarray(decayed)[old_only], 0.9 * np.asarray(grid)[old_only])
     for update in range(4, 4 * 60):
         decayed = update_grid(decayed, moved, key, update, cells_per_update, BOX, 0.9)
-    now = np.asarray(grid_lib.occupied_cells(decayed, step, 0.01, False)).reshape(occupied.shape)
+    now = np.asarray(grid_lib.occupied_cells(decayed, step, 0.01)).reshape(occupied.shape)
     assert not np.any(now[old_only]) and np.any(now)
 
 
@@ -243,9 +243,8 @@ def test_unvisited_cells_and_the_warm_up_count_as_occupied(tiny_config):
     grid = grid_lib.init_grid(8)
     assert bool(jnp.all(grid.occupied))
     density = grid.density.at[0, 0, 0].set(0.0)
-    occupied = grid_lib.occupied_cells(density, 0.01, 0.01, False)
+    occupied = grid_lib.occupied_cells(density, 0.01, 0.01)
     assert not bool(occupied[0]) and bool(jnp.all(occupied[1:]))
-    assert bool(jnp.all(grid_lib.occupied_cells(jnp.zeros((8, 8, 8)), 0.01, 0.01, True)))
 
     # updated_grid: no update inside the warm-up (every cell stays occupied, whatever
     # the network says); the first, at its end, visits every cell; later ones on
@@ -262,7 +261,6 @@ def test_unvisited_cells_and_the_warm_up_count_as_occupied(tiny_config):
         grid_lib.occupied_cells,
         step_size=grid_lib.march_step(config.grid_bounds, config.march_steps),
         threshold=config.grid_threshold,
-        all_occupied=False,
     )
     for step in (3, 4):
         same = updated_grid(state.grid, state.params, jnp.asarray(step), key, config)
