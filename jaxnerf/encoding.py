@@ -1,6 +1,8 @@
 """Positional encoding gamma(p) of the NeRF paper."""
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def encoded_size(input_dims: int, num_freqs: int, include_input: bool = True) -> int:
@@ -8,19 +10,65 @@ def encoded_size(input_dims: int, num_freqs: int, include_input: bool = True) ->
     return input_dims * (int(include_input) + 2 * num_freqs)
 
 
-# Octaves evaluated with sin and cos; the ones between are doubled from the previous
-# (each doubling at most doubles the error: 3 doublings stay within 1e-6). On XLA:CPU
-# a sine costs about 9 ns; the encoding was 28% of the CPU preset's render time.
-_EXACT_EVERY = 4
+def _leading_bits(value: float, bits: int) -> float:
+    """value rounded to `bits` significant bits (exactly representable in float32)."""
+    mantissa, exponent = np.frexp(value)
+    return float(np.ldexp(np.round(np.ldexp(mantissa, bits)), exponent - bits))
+
+
+# pi/2 in three parts for Cody-Waite reduction: the first two have 11 significant
+# bits, so n * part is exact in float32 for quadrant counts n < 2^13 (angles up to
+# about 12800 radians; beyond, the error grows with n).
+_HALF_PI = np.pi / 2
+_HALF_PI_1 = _leading_bits(_HALF_PI, 11)
+_HALF_PI_2 = _leading_bits(_HALF_PI - _HALF_PI_1, 11)
+_HALF_PI_3 = float(np.float32(_HALF_PI - _HALF_PI_1 - _HALF_PI_2))
+
+
+@jax.custom_jvp
+def sin_cos(angle: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """sin and cos of angle [...] float32, within 1e-7 of float64 up to |angle| ~ 12800.
+
+    XLA:CPU calls a scalar sine per element (9-27 ns on the 2-core CPUs, most of the
+    encoding's time); this is multiplies, adds and selects, which it vectorises
+    (about 3 ns for both). The angle is reduced to r in [-pi/4, pi/4] and its
+    quadrant n (angle = r + n pi/2); Taylor polynomials to r^9 and r^10 leave at most
+    2e-9 there; the quadrant swaps and negates them.
+    """
+    quadrant = jnp.round(angle * np.float32(2 / np.pi))
+    r = angle - quadrant * np.float32(_HALF_PI_1)
+    r = (r - quadrant * np.float32(_HALF_PI_2)) - quadrant * np.float32(_HALF_PI_3)
+    r2 = r * r
+    sine = r + r * r2 * (-1 / 6 + r2 * (1 / 120 + r2 * (-1 / 5040 + r2 * (1 / 362880))))
+    cosine = 1 + r2 * (-1 / 2 + r2 * (1 / 24 + r2 * (-1 / 720 + r2 * (1 / 40320 - r2 / 3628800))))
+    turn = quadrant.astype(jnp.int32) & 3  # angle = r + turn * pi/2 modulo 2 pi.
+    odd = (turn & 1) == 1
+    sine, cosine = jnp.where(odd, cosine, sine), jnp.where(odd, sine, cosine)
+    sine = jnp.where(turn >= 2, -sine, sine)
+    cosine = jnp.where((turn == 1) | (turn == 2), -cosine, cosine)
+    return sine, cosine
+
+
+@sin_cos.defjvp
+def _sin_cos_jvp(primals, tangents):
+    (angle,), (d_angle,) = primals, tangents
+    sine, cosine = sin_cos(angle)
+    return (sine, cosine), (cosine * d_angle, -sine * d_angle)
+
+
+def _octave_matrix(input_dims: int, num_freqs: int) -> np.ndarray:
+    """[D, L D] float32 with 2^k at (d, k D + d): x @ it lays out 2^k x octave by octave."""
+    matrix = np.zeros((input_dims, num_freqs * input_dims), np.float32)
+    for k in range(num_freqs):
+        matrix[np.arange(input_dims), k * input_dims + np.arange(input_dims)] = 2.0**k
+    return matrix
 
 
 def positional_encoding(x: jnp.ndarray, num_freqs: int, include_input: bool = True) -> jnp.ndarray:
     """Lifts coordinates to sines and cosines of octave frequencies.
 
     gamma(p) = (sin(2^k p), cos(2^k p)) for k = 0 .. num_freqs - 1, without the pi
-    of the paper's formula, as in the paper's code. Every fourth octave is computed
-    with sin and cos, the others by the double-angle formulas (five times fewer
-    transcendental calls, within 1e-6 of sin and cos).
+    of the paper's formula, as in the paper's code.
 
     x: [..., D] float32, coordinates.
     num_freqs: L, the number of octaves; 0 gives the input alone.
@@ -30,13 +78,11 @@ def positional_encoding(x: jnp.ndarray, num_freqs: int, include_input: bool = Tr
       each block D wide.
     """
     parts = [x] if include_input else []
-    sines, cosines = [], []
-    for k in range(num_freqs):
-        if k % _EXACT_EVERY == 0:
-            # 2^k x is exact in floating point: sin and cos are as accurate as they get.
-            sine, cosine = jnp.sin(2.0**k * x), jnp.cos(2.0**k * x)
-        else:  # sin 2t = 2 sin t cos t, cos 2t = (cos t - sin t)(cos t + sin t).
-            sine, cosine = 2.0 * sine * cosine, (cosine - sine) * (cosine + sine)
-        sines.append(sine)
-        cosines.append(cosine)
-    return jnp.concatenate(parts + sines + cosines, axis=-1)
+    if num_freqs > 0:
+        # The angles come from a matmul with a 0/2^k matrix (every product exact):
+        # built from [..., D] pieces, XLA:CPU's elementwise loops over a minor axis
+        # of 3 and their concatenation cost 3x the whole encoding.
+        octaves = jnp.asarray(_octave_matrix(x.shape[-1], num_freqs))
+        angles = jnp.matmul(x, octaves, precision=jax.lax.Precision.HIGHEST)
+        parts.extend(sin_cos(angles))
+    return jnp.concatenate(parts, axis=-1)

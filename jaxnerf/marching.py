@@ -51,14 +51,22 @@ RENDER_ROUND_SAMPLES = 32768
 
 
 class Marched(NamedTuple):
-    """The march of a batch of rays.
+    """The march of a batch of rays: step k of ray i lies at distance
+    t_start[i] + (k + offset[i]) * step_t[i] (sampling.march_distances).
 
-    t_vals: [batch, num_steps] float32, step distances along each ray.
+    t_start: [batch] float32, where each ray enters the marched interval.
+    step_t: [batch] float32, one step in units of t.
+    offset: [batch] float32, the jitter in [0, 1) of each ray's steps (0.5: midpoints).
     keep: [batch, num_steps] bool, steps inside the interval and in an occupied cell.
     step_length: python float, the world length of one step.
+
+    The distances are not stored: a render's march holds 15 million steps, and
+    writing them out (then padding them into blocks) took as long as finding them.
     """
 
-    t_vals: jnp.ndarray
+    t_start: jnp.ndarray
+    step_t: jnp.ndarray
+    offset: jnp.ndarray
     keep: jnp.ndarray
     step_length: float
 
@@ -69,32 +77,58 @@ def num_march_steps(config: Config) -> int:
 
 
 def march(
-    rays: Rays, occupied: jnp.ndarray, config: Config, jitter: jnp.ndarray | None
+    rays: Rays,
+    occupied: jnp.ndarray,
+    config: Config,
+    jitter: jnp.ndarray | None,
+    num_steps: int | None = None,
 ) -> Marched:
     """Marches rays [batch] through the grid.
 
     occupied: [R^3] bool (grid.OccupancyGrid.occupied, flat).
     jitter: [batch] uniform draws in [0, 1) (training) or None (step midpoints).
+    num_steps: steps per ray, at least num_march_steps(config) (the default); steps
+      past the box are never kept.
     """
     box = config.grid_bounds
     resolution = round(occupied.size ** (1 / 3))
+    num_steps = num_march_steps(config) if num_steps is None else num_steps
     step_length = grid_lib.march_step(box, config.march_steps)
     t_enter, t_exit = grid_lib.ray_box_interval(rays.origins, rays.directions, box)
     t_start = jnp.maximum(t_enter, config.near)
     t_end = jnp.minimum(t_exit, config.far)
     step_t = step_length / jnp.linalg.norm(rays.directions, axis=-1)
-    t_vals = sampling.march_distances(t_start, step_t, num_march_steps(config), jitter)
+    offset = jnp.full(t_start.shape, 0.5, jnp.float32) if jitter is None else jitter
+    # Steps k inside [t_start, t_end) are those with k + offset < (t_end - t_start) /
+    # step_t: one count per ray, not a test per step (that, and the box test per
+    # step, made the render's march 1.7x slower). A miss (t_end <= t_start, or nan)
+    # counts 0; a point rounded just outside the box reads its nearest cell.
+    inside = jnp.ceil((t_end - t_start) / step_t - offset)
+    inside = jnp.clip(jnp.where(jnp.isnan(inside), 0.0, inside), 0, num_steps).astype(jnp.int32)
+    t_vals = sampling.march_distances(t_start, step_t, num_steps, offset)
     points = tuple(
         rays.origins[:, axis, None] + t_vals * rays.directions[:, axis, None] for axis in range(3)
     )
-    cell, in_box = grid_lib.cell_of(points, box, resolution)
-    keep = (t_vals < t_end[:, None]) & in_box & occupied.reshape(-1)[cell]
-    return Marched(t_vals, keep, step_length)
+    cell, _ = grid_lib.cell_of(points, box, resolution)
+    steps = jnp.arange(num_steps, dtype=jnp.int32)[None, :]
+    keep = (steps < inside[:, None]) & occupied.reshape(-1)[cell]
+    return Marched(t_start, step_t, offset, keep, step_length)
 
 
-def _packed_t(t_vals: jnp.ndarray, ray_index: jnp.ndarray, step_index: jnp.ndarray):
-    rows = jnp.minimum(ray_index, t_vals.shape[0] - 1)
-    return t_vals[rows, step_index]
+def step_distances(marched: Marched) -> jnp.ndarray:
+    """[batch, num_steps] float32: the distance of every step of the march."""
+    num_steps = marched.keep.shape[1]
+    return sampling.march_distances(marched.t_start, marched.step_t, num_steps, marched.offset)
+
+
+def packed_distances(
+    marched: Marched, ray_index: jnp.ndarray, step_index: jnp.ndarray
+) -> jnp.ndarray:
+    """[S] float32: the distances of packed steps (ray_index [S] may hold batch for
+    unused slots: clipped)."""
+    rows = jnp.minimum(ray_index, marched.t_start.shape[0] - 1)
+    steps = step_index.astype(jnp.float32) + marched.offset[rows]
+    return marched.t_start[rows] + steps * marched.step_t[rows]
 
 
 class MarchedRender(NamedTuple):
@@ -145,7 +179,7 @@ def cull_hidden_steps(
     """
     batch, num_steps = marched.keep.shape
     pack = sampling.pack_samples(marched.keep, budget)
-    t = _packed_t(marched.t_vals, pack.ray_index, pack.step_index)
+    t = packed_distances(marched, pack.ray_index, pack.step_index)
     density = rendering.density_from_raw(jax.lax.stop_gradient(density_field(pack.ray_index, t)))
     optical = jnp.where(pack.valid, density * marched.step_length, 0.0)
     before = rendering.segmented_cumsum(optical, pack.ray_index) - optical
@@ -198,7 +232,7 @@ def train_pass(
         pack = sampling.pack_samples(marched.keep, batch * config.samples_per_ray)
     else:
         pack = sampling.first_samples_per_ray(marched.keep, config.samples_per_ray)
-    t = _packed_t(marched.t_vals, pack.ray_index, pack.step_index)
+    t = packed_distances(marched, pack.ray_index, pack.step_index)
     rgb, raw_density = field(pack.ray_index, t)
     density = rendering.density_from_raw(raw_density, density_noise)
     step_length = marched.step_length
@@ -242,12 +276,9 @@ def render_rounds(
     blocks cost one test each.
     """
     batch = rays.origins.shape[0]
-    marched = march(rays, occupied, config, None)
-    num_steps = marched.keep.shape[1]
-    num_blocks = -(-num_steps // window)
-    padding = ((0, 0), (0, num_blocks * window - num_steps))
-    keep = jnp.pad(marched.keep, padding).reshape(batch, num_blocks, window)
-    t_vals = jnp.pad(marched.t_vals, padding).reshape(batch, num_blocks, window)
+    num_blocks = -(-num_march_steps(config) // window)
+    marched = march(rays, occupied, config, None, num_blocks * window)
+    keep = marched.keep.reshape(batch, num_blocks, window)
     occupied_blocks = jnp.any(keep, axis=-1)
     # Per ray, its blocks with kept steps first (in march order): [batch, num_blocks].
     table = sampling.first_samples_per_ray(occupied_blocks, num_blocks).step_index
@@ -270,7 +301,8 @@ def render_rounds(
         in_window = open_rays[:, None] & keep[rows, block]
         pack = sampling.pack_samples(in_window, budget)
         packed_rows = jnp.minimum(pack.ray_index, batch - 1)
-        t = t_vals[packed_rows, block[packed_rows], pack.step_index]
+        steps = block[packed_rows] * window + pack.step_index
+        t = packed_distances(marched, pack.ray_index, steps)
         rgb, raw_density = field(pack.ray_index, t)
         composite = rendering.composite_packed(
             rgb,

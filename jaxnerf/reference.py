@@ -2,7 +2,7 @@
 
 Training and rendering never use this module. The tests check that the optimized
 train step and renderer (model.py, training.py: split matmuls, the direction term
-once per ray, octaves of the encoding by double angles, exp-of-cumsum
+once per ray, a polynomial sine for the encoding's octaves, exp-of-cumsum
 transmittance, counting instead of searching, rays in groups) agree with it, and
 the benchmark times it beside them. Each function follows the paper and its code
 as directly as it can: concatenations, sin and cos, cumprod, searchsorted, the

@@ -1,3 +1,4 @@
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -34,4 +35,17 @@ def test_high_octaves_match_float64_sin_and_cos():
     sines = [np.sin(2.0**k * x64) for k in range(10)]
     cosines = [np.cos(2.0**k * x64) for k in range(10)]
     want = np.concatenate([x64, *sines, *cosines], axis=-1)
-    np.testing.assert_allclose(got, want, atol=2e-6)
+    np.testing.assert_allclose(got, want, atol=3e-7)
+
+
+def test_sin_cos_match_float64_over_wide_angles_and_differentiate_exactly():
+    angles = np.random.default_rng(1).uniform(-12000, 12000, 200000).astype(np.float32)
+    angles[:9] = [0.0, np.pi / 4, -np.pi / 4, np.pi / 2, np.pi, 3 * np.pi / 2, 1e-30, -7.5, 7.5]
+    sine, cosine = encoding.sin_cos(jnp.asarray(angles))
+    a64 = angles.astype(np.float64)
+    np.testing.assert_allclose(np.asarray(sine), np.sin(a64), atol=2e-7, rtol=0)
+    np.testing.assert_allclose(np.asarray(cosine), np.cos(a64), atol=2e-7, rtol=0)
+    # The derivatives are cos and -sin themselves, not the polynomials' derivatives.
+    grad = jax.grad(lambda a: jnp.sum(3.0 * encoding.sin_cos(a)[0] - encoding.sin_cos(a)[1]))
+    got = np.asarray(grad(jnp.asarray(angles[:1000])))
+    np.testing.assert_allclose(got, 3 * np.cos(a64[:1000]) + np.sin(a64[:1000]), atol=1e-6)

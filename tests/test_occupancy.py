@@ -75,15 +75,16 @@ def _theta():
 def _dense_reference(theta, rays, marched, config):
     """Dense quadrature of the same march: every step inside the box and [near, far]."""
     field = _analytic_field(theta, rays)
-    batch, steps = marched.t_vals.shape
+    marched_t = marching.step_distances(marched)
+    batch, steps = marched_t.shape
     rows = jnp.repeat(jnp.arange(batch), steps)
-    rgb, raw = field(rows, marched.t_vals.reshape(-1))
+    rgb, raw = field(rows, marched_t.reshape(-1))
     inside = marched.keep  # All cells occupied: keep is "inside the interval".
     density = jnp.where(inside, jax.nn.relu(raw.reshape(batch, steps)), 0.0)
     # One extra step of zero density makes every real step's interval one step long
     # (volume_render treats the last interval as infinite).
-    step_t = marched.t_vals[:, -1:] - marched.t_vals[:, -2:-1]
-    t_vals = jnp.concatenate([marched.t_vals, marched.t_vals[:, -1:] + step_t], axis=-1)
+    step_t = marched_t[:, -1:] - marched_t[:, -2:-1]
+    t_vals = jnp.concatenate([marched_t, marched_t[:, -1:] + step_t], axis=-1)
     density = jnp.concatenate([density, jnp.zeros((batch, 1))], axis=-1)
     rgb = jnp.concatenate([rgb.reshape(batch, steps, 3), jnp.zeros((batch, 1, 3))], axis=1)
     return rendering.volume_render(rgb, density, t_vals, rays.directions, False)
@@ -173,7 +174,7 @@ def test_one_occupied_cell_holds_every_sample_and_a_slab_gives_the_closed_form()
     pack = jax.jit(sampling.pack_samples, static_argnums=1)(marched.keep, 4 * 64)
     used = np.asarray(pack.valid)
     rows = np.minimum(np.asarray(pack.ray_index), 3)[used]
-    t = np.asarray(marched.t_vals)[rows, np.asarray(pack.step_index)[used]]
+    t = np.asarray(marching.step_distances(marched))[rows, np.asarray(pack.step_index)[used]]
     inside = np.asarray(origins)[rows] + t[:, None] * np.asarray(directions)[rows]
     assert len(inside) > 0
     assert np.all((inside[:, 0] >= -0.5) & (inside[:, 0] <= 0.0))
@@ -605,3 +606,19 @@ def test_step_variants_change_only_the_named_fields_with_their_types():
     assert restored == base
     with pytest.raises(ConfigError, match="grid_cells"):
         step_variants.variant_config(base, "grid_cells=3")
+
+
+def test_packed_distances_are_the_march_steps_they_name():
+    config = _config()
+    rays = _rays(16, seed=5)
+    occupied = jnp.ones((4**3,), bool)
+    for jitter in (None, jax.random.uniform(jax.random.key(7), (16,))):
+        marched = march(rays, occupied, config, jitter)
+        pack = sampling.pack_samples(marched.keep, 16 * 40)
+        got = marching.packed_distances(marched, pack.ray_index, pack.step_index)
+        every = marching.step_distances(marched)
+        rows = np.minimum(np.asarray(pack.ray_index), 15)
+        want = np.asarray(every)[rows, np.asarray(pack.step_index)]
+        used = np.asarray(pack.valid)
+        assert used.sum() > 100
+        np.testing.assert_allclose(np.asarray(got)[used], want[used], rtol=1e-6)
