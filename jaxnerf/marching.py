@@ -45,9 +45,14 @@ DensityField = Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray]
 EARLY_STOP_TRANSMITTANCE = 1e-4
 _STOP_OPTICAL_DEPTH = -math.log(EARLY_STOP_TRANSMITTANCE)
 # March steps per block; a rendering round evaluates one block of each open ray.
-RENDER_WINDOW = 16
-# Samples evaluated per rendering round (fewer for small chunks).
-RENDER_ROUND_SAMPLES = 32768
+# Samples evaluated per rendering round (fewer for small chunks). On the trained lego
+# run, 8 steps and 16384 samples rendered a 200x200 view in 1.01-1.07 s, 16 and 32768
+# in 1.14-1.17, 16 and 16384 in 1.14-1.16, 8 and 8192 in 1.10-1.18, 4 and 16384 in
+# 1.32-1.34 (one process, 3 views each, 2-core Xeon): shorter blocks waste fewer
+# evaluations behind the point where a ray stops, smaller rounds keep the layers'
+# activations in cache, and both add rounds.
+RENDER_WINDOW = 8
+RENDER_ROUND_SAMPLES = 16384
 
 
 class Marched(NamedTuple):
