@@ -622,3 +622,33 @@ def test_packed_distances_are_the_march_steps_they_name():
         used = np.asarray(pack.valid)
         assert used.sum() > 100
         np.testing.assert_allclose(np.asarray(got)[used], want[used], rtol=1e-6)
+
+
+def test_march_keeps_the_steps_inside_the_box_interval_and_occupied_cells():
+    # The march counts each ray's steps inside [t_start, t_end) once; here every step
+    # is tested on its own in float64: in the box, before far and past near, in an
+    # occupied cell of a random grid. Rays start inside the box too (near = 0.5 there).
+    config = _config(grid_resolution=8, march_steps=60, near=0.5, far=3.5)
+    rng = np.random.default_rng(11)
+    occupied = jnp.asarray(rng.uniform(size=8**3) < 0.4)
+    rays = _rays(300, seed=4)
+    inner = Rays(
+        jnp.asarray(rng.uniform(-0.5, 0.5, (60, 3)), jnp.float32), rays.directions[:60],
+        rays.viewdirs[:60],
+    )  # fmt: skip
+    rays = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), rays, inner)
+    jitter = jax.random.uniform(jax.random.key(2), (360,))
+    for offsets in (None, jitter):
+        marched = march(rays, occupied, config, offsets)
+        t = np.asarray(marching.step_distances(marched), np.float64)
+        origins = np.asarray(rays.origins, np.float64)
+        points = origins[:, None, :] + t[..., None] * np.asarray(rays.directions)[:, None, :]
+        in_box = np.all(np.abs(points) <= 1.0, axis=-1)
+        cells = np.clip(np.floor((points + 1.0) / 2.0 * 8), 0, 7).astype(int)
+        flat = (cells[..., 0] * 8 + cells[..., 1]) * 8 + cells[..., 2]
+        in_range = (t >= config.near) & (t < config.far)
+        want = in_box & in_range & np.asarray(occupied)[flat]
+        got = np.asarray(marched.keep)
+        assert want.sum() > 2000 and want.shape == got.shape
+        # Float32 against float64 may differ only at a face of the box or a cell.
+        assert (got != want).sum() <= 3, (got != want).sum()
