@@ -61,24 +61,22 @@ def march_step(box: Box, march_steps: int) -> float:
 
 def cell_of(
     coordinates: tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray], box: Box, resolution: int
-) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """The flat cell index (i * R^2 + j * R + k) of each point, and whether it is inside.
+) -> jnp.ndarray:
+    """The flat cell index (i * R^2 + j * R + k) of each point.
 
     coordinates: the points' x, y and z, three float32 arrays [...] of one shape (not
       one array [..., 3]: with 3 innermost, the millions of points of a march vectorise
       poorly, 2x the time).
-    Returns: index [...] int32 in [0, R^3) (points outside get the nearest cell's), and
-      inside [...] bool.
+    Returns: index [...] int32 in [0, R^3); points outside the box get the nearest
+      cell's (the march keeps only steps inside it).
     """
     lo, hi = np.asarray(box[0], np.float32), np.asarray(box[1], np.float32)
     index = jnp.zeros(coordinates[0].shape, jnp.int32)
-    inside = jnp.ones(coordinates[0].shape, bool)
     for axis, coordinate in enumerate(coordinates):
         unit = (coordinate - lo[axis]) / (hi[axis] - lo[axis])
-        inside = inside & (unit >= 0.0) & (unit <= 1.0)
         ijk = jnp.clip(jnp.floor(unit * resolution).astype(jnp.int32), 0, resolution - 1)
         index = index * resolution + ijk
-    return index, inside
+    return index
 
 
 def occupied_cells(grid: jnp.ndarray, step_size: float, threshold: float) -> jnp.ndarray:

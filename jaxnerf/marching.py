@@ -114,7 +114,7 @@ def march(
     points = tuple(
         rays.origins[:, axis, None] + t_vals * rays.directions[:, axis, None] for axis in range(3)
     )
-    cell, _ = grid_lib.cell_of(points, box, resolution)
+    cell = grid_lib.cell_of(points, box, resolution)
     steps = jnp.arange(num_steps, dtype=jnp.int32)[None, :]
     keep = (steps < inside[:, None]) & occupied.reshape(-1)[cell]
     return Marched(t_start, step_t, offset, keep, step_length)
