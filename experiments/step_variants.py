@@ -23,7 +23,6 @@ import jax
 import numpy as np
 from absl import app, flags
 
-from experiments.sweep import axes
 from jaxnerf import devices, errors, ray_store, runs, training
 from jaxnerf.config import Config
 
@@ -37,12 +36,13 @@ FLAGS = flags.FLAGS
 
 def variant_config(config: Config, text: str) -> Config:
     """The config with the fields of 'field=value,field=value' changed."""
-    changes, flag, types = {}, f"--variant={text}", axes.field_types()
+    changes = {}
     for item in filter(None, text.split(",")):
         name, _, value = item.partition("=")
-        if name not in types:
-            raise errors.ConfigError(f"{flag}: {name!r} is not a config field.")
-        changes[name] = axes.parse_value(name, value, flag)  # The sweeps' typed parsing.
+        if name not in {f.name for f in dataclasses.fields(Config)}:
+            raise errors.ConfigError(f"--variant={text}: {name!r} is not a config field.")
+        kind = type(getattr(config, name))
+        changes[name] = value.lower() in ("1", "true") if kind is bool else kind(value)
     return dataclasses.replace(config, **changes)
 
 
