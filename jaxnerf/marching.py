@@ -50,9 +50,14 @@ _STOP_OPTICAL_DEPTH = -math.log(EARLY_STOP_TRANSMITTANCE)
 # in 1.14-1.17, 16 and 16384 in 1.14-1.16, 8 and 8192 in 1.10-1.18, 4 and 16384 in
 # 1.32-1.34 (one process, 3 views each, 2-core Xeon): shorter blocks waste fewer
 # evaluations behind the point where a ray stops, smaller rounds keep the layers'
-# activations in cache, and both add rounds.
+# activations in cache, and both add rounds. The last rounds of a view are part
+# full (13-15% of a view's slots held no sample), so a round is evaluated in pieces,
+# up to its last used slot: with pieces of 4096, rounds of 16384 took 0.69-0.78 s a
+# view and 32768 0.70-0.80 s against 0.80-0.89 s unpieced (later session, one
+# process, 5 rounds of the same 3 views); the larger rounds halve the rounds.
 RENDER_WINDOW = 8
-RENDER_ROUND_SAMPLES = 16384
+RENDER_ROUND_SAMPLES = 32768
+RENDER_PIECE_SAMPLES = 4096
 
 
 class Marched(NamedTuple):
@@ -134,6 +139,36 @@ def packed_distances(
     rows = jnp.minimum(ray_index, marched.t_start.shape[0] - 1)
     steps = step_index.astype(jnp.float32) + marched.offset[rows]
     return marched.t_start[rows] + steps * marched.step_t[rows]
+
+
+def _evaluate_in_pieces(
+    field: Field, pack: sampling.PackedSamples, t: jnp.ndarray, piece: int
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """field on the used slots of a pack, `piece` slots at a time: (rgb [budget, 3],
+    raw density [budget]), zeros past the last piece holding a sample.
+
+    pack_samples puts the used slots first, so only the pieces up to the last used
+    slot are evaluated: a round that is not full (the last rounds of a render, whose
+    few open rays hold a fraction of the budget) costs the pieces it fills, with one
+    compiled network of `piece` rows. t: [budget] distances. budget: a multiple of
+    piece.
+    """
+    budget = t.shape[0]
+    used = jnp.sum(pack.valid, dtype=jnp.int32)
+
+    def evaluate(i, outputs):
+        start = i * piece
+        rgb, raw = field(
+            jax.lax.dynamic_slice(pack.ray_index, (start,), (piece,)),
+            jax.lax.dynamic_slice(t, (start,), (piece,)),
+        )
+        return (
+            jax.lax.dynamic_update_slice(outputs[0], rgb, (start, 0)),
+            jax.lax.dynamic_update_slice(outputs[1], raw, (start,)),
+        )
+
+    zeros = (jnp.zeros((budget, 3), jnp.float32), jnp.zeros((budget,), jnp.float32))
+    return jax.lax.fori_loop(0, -(-used // piece), evaluate, zeros)
 
 
 class MarchedRender(NamedTuple):
@@ -268,6 +303,7 @@ def render_rounds(
     config: Config,
     window: int = RENDER_WINDOW,
     round_samples: int = RENDER_ROUND_SAMPLES,
+    piece_samples: int = RENDER_PIECE_SAMPLES,
 ) -> MarchedRender:
     """Deterministic rendering of rays [batch], in rounds with early ray termination.
 
@@ -275,7 +311,8 @@ def render_rounds(
     next block holding a kept step of every open ray (one with such blocks left and
     a transmittance still above EARLY_STOP_TRANSMITTANCE), packs the kept steps of
     whole blocks into round_samples slots (rays that do not fit wait for a later
-    round), evaluates them and composites them behind what the ray has gathered so
+    round), evaluates them piece_samples at a time up to the last used slot
+    (_evaluate_in_pieces) and composites them behind what the ray has gathered so
     far. The loop ends when no ray is open; each round advances at least the first
     open ray, so it ends. Only the blocks are ranked, not every march step: empty
     blocks cost one test each.
@@ -290,6 +327,8 @@ def render_rounds(
     table = table.reshape(batch, num_blocks)
     counts = jnp.sum(occupied_blocks, axis=-1, dtype=jnp.int32)
     budget = max(window, min(batch * window, round_samples))
+    piece = min(budget, piece_samples)
+    budget = -(-budget // piece) * piece
     rows = jnp.arange(batch)
 
     def is_open(position, optical_depth):
@@ -308,7 +347,7 @@ def render_rounds(
         packed_rows = jnp.minimum(pack.ray_index, batch - 1)
         steps = block[packed_rows] * window + pack.step_index
         t = packed_distances(marched, pack.ray_index, steps)
-        rgb, raw_density = field(pack.ray_index, t)
+        rgb, raw_density = _evaluate_in_pieces(field, pack, t, piece)
         composite = rendering.composite_packed(
             rgb,
             rendering.density_from_raw(raw_density),

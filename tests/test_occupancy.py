@@ -142,6 +142,16 @@ def test_render_rounds_equal_one_pass_up_to_early_termination():
     rounds = jax.jit(
         lambda: marching.render_rounds(field, rays, occupied, config, window=3, round_samples=16)
     )()
+    # Evaluated 4 slots at a time up to each round's last used one: the same render
+    # (up to how XLA fuses the field's arithmetic).
+    pieces = jax.jit(
+        lambda: marching.render_rounds(
+            field, rays, occupied, config, window=3, round_samples=16, piece_samples=4
+        )
+    )()
+    for name in ("rgb", "acc", "depth"):
+        np.testing.assert_allclose(getattr(pieces, name), getattr(rounds, name), atol=1e-6)
+    np.testing.assert_array_equal(pieces.num_samples, rounds.num_samples)
     stop = marching.EARLY_STOP_TRANSMITTANCE
     np.testing.assert_allclose(rounds.acc, whole.acc, atol=2 * stop)
     np.testing.assert_allclose(rounds.rgb, whole.rgb, atol=2 * stop)
@@ -150,6 +160,25 @@ def test_render_rounds_equal_one_pass_up_to_early_termination():
     assert opaque.any()
     assert np.all(np.asarray(rounds.num_samples)[opaque] < np.asarray(whole.num_kept)[opaque])
     assert np.all(rounds.num_samples <= rounds.num_kept)
+
+
+def test_pieces_evaluate_the_used_slots_and_no_piece_past_them():
+    # 5 used slots of 16, pieces of 4: slots 0-7 are evaluated, 8-15 left at zero.
+    valid = jnp.arange(16) < 5
+    pack = sampling.PackedSamples(
+        jnp.where(valid, jnp.arange(16) // 2, 16), jnp.zeros(16, jnp.int32), valid, None
+    )
+    t = jnp.arange(16, dtype=jnp.float32) + 1.0
+
+    def field(ray_index, t):
+        return jnp.stack([t, 2 * t, ray_index.astype(jnp.float32)], -1), -t
+
+    rgb, raw = jax.jit(lambda: marching._evaluate_in_pieces(field, pack, t, 4))()
+    expected_rgb, expected_raw = field(pack.ray_index, t)
+    evaluated = np.arange(16) < 8
+    np.testing.assert_array_equal(rgb[evaluated], expected_rgb[evaluated])
+    np.testing.assert_array_equal(raw[evaluated], expected_raw[evaluated])
+    assert not np.any(rgb[~evaluated]) and not np.any(raw[~evaluated])
 
 
 def test_one_occupied_cell_holds_every_sample_and_a_slab_gives_the_closed_form():
