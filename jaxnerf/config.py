@@ -29,6 +29,8 @@ SAFE_TO_CHANGE_ON_RESUME = frozenset(
         "chunk",
         # How rays are grouped changes only the order of float sums, not the result.
         "group_rays",
+        # Pieces of the network's evaluation: the same samples, other float rounding.
+        "train_piece_samples",
         "eval_at_end",
         "eval_max_images",
         # What training shows of itself, not what it trains.
@@ -51,7 +53,9 @@ SAFE_TO_CHANGE_ON_RESUME = frozenset(
 
 # Fields that jitted code never reads (the central-crop rays of precrop_steps reach the
 # train step as an index array, not through the config).
-_NOT_COMPILED = (SAFE_TO_CHANGE_ON_RESUME - {"max_steps", "group_rays"}) | {
+_NOT_COMPILED = (
+    SAFE_TO_CHANGE_ON_RESUME - {"max_steps", "group_rays", "train_piece_samples"}
+) | {
     "precrop_steps",
     "precrop_fraction",
     "viewer",
@@ -83,6 +87,7 @@ _TRAIN_STEP_ONLY = (
     "cull_samples_per_ray",
     "max_samples_per_ray",
     "compaction",
+    "train_piece_samples",
 )
 
 
@@ -134,6 +139,7 @@ _NON_NEGATIVE_FIELDS = (
     "grid_warmup_steps",
     "cull_samples_per_ray",
     "max_samples_per_ray",
+    "train_piece_samples",
     "num_train_images",
     "skip_layer",
 )
@@ -243,6 +249,12 @@ class Config:
         "of them (s = ceil(kept / this), from a random first one), each standing for s "
         "steps, so that rays through a still foggy grid fit the budget at a coarser "
         "quadrature (0: never thinned). Rendering always takes every step.",
+    )
+    train_piece_samples: int = _field(
+        0,
+        "Occupancy sampler, training with packed compaction: the network evaluates the "
+        "step's budget this many samples at a time and skips the pieces past its last "
+        "used slot, forward and backward (0: the whole budget in one call).",
     )
     compaction: str = _field(
         "packed",

@@ -141,34 +141,41 @@ def packed_distances(
     return marched.t_start[rows] + steps * marched.step_t[rows]
 
 
-def _evaluate_in_pieces(
-    field: Field, pack: sampling.PackedSamples, t: jnp.ndarray, piece: int
+def evaluate_in_pieces(
+    field: Field, ray_index: jnp.ndarray, t: jnp.ndarray, valid: jnp.ndarray, piece: int
 ) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """field on the used slots of a pack, `piece` slots at a time: (rgb [budget, 3],
-    raw density [budget]), zeros past the last piece holding a sample.
+    """field on packed samples, `piece` slots at a time, skipping the pieces past the
+    last used slot: (rgb [budget, 3], raw density [budget]), zeros in skipped pieces.
 
-    pack_samples puts the used slots first, so only the pieces up to the last used
-    slot are evaluated: a round that is not full (the last rounds of a render, whose
-    few open rays hold a fraction of the budget) costs the pieces it fills, with one
-    compiled network of `piece` rows. t: [budget] distances. budget: a multiple of
-    piece.
+    ray_index, t, valid: [budget], a pack whose used slots come first
+    (sampling.pack_samples). A budget that is seldom full (late in training, and the
+    last rounds of a render, whose few open rays fill a fraction of it) then costs
+    the pieces it fills, forward and backward, with one compiled network of `piece`
+    rows (a lax.cond per piece in a scan: differentiable). piece <= 0 or >= budget:
+    one call of field on the whole budget.
     """
     budget = t.shape[0]
-    used = jnp.sum(pack.valid, dtype=jnp.int32)
+    if piece <= 0 or piece >= budget:
+        return field(ray_index, t)
+    num_pieces = -(-budget // piece)
+    padding = num_pieces * piece - budget
+    used = jnp.sum(valid, dtype=jnp.int32)
+    ray_pieces = jnp.pad(ray_index, (0, padding), mode="edge").reshape(num_pieces, piece)
+    t_pieces = jnp.pad(t, (0, padding)).reshape(num_pieces, piece)
+    outputs = jax.eval_shape(field, ray_pieces[0], t_pieces[0])
 
-    def evaluate(i, outputs):
-        start = i * piece
-        rgb, raw = field(
-            jax.lax.dynamic_slice(pack.ray_index, (start,), (piece,)),
-            jax.lax.dynamic_slice(t, (start,), (piece,)),
+    def evaluate(carry, inputs):
+        first, piece_rays, piece_t = inputs
+        values = jax.lax.cond(
+            first < used,
+            lambda: field(piece_rays, piece_t),
+            lambda: jax.tree.map(lambda o: jnp.zeros(o.shape, o.dtype), outputs),
         )
-        return (
-            jax.lax.dynamic_update_slice(outputs[0], rgb, (start, 0)),
-            jax.lax.dynamic_update_slice(outputs[1], raw, (start,)),
-        )
+        return carry, values
 
-    zeros = (jnp.zeros((budget, 3), jnp.float32), jnp.zeros((budget,), jnp.float32))
-    return jax.lax.fori_loop(0, -(-used // piece), evaluate, zeros)
+    firsts = jnp.arange(num_pieces, dtype=jnp.int32) * piece
+    _, (rgb, raw) = jax.lax.scan(evaluate, None, (firsts, ray_pieces, t_pieces))
+    return rgb.reshape(-1, rgb.shape[-1])[:budget], raw.reshape(-1)[:budget]
 
 
 class MarchedRender(NamedTuple):
@@ -273,7 +280,12 @@ def train_pass(
     else:
         pack = sampling.first_samples_per_ray(marched.keep, config.samples_per_ray)
     t = packed_distances(marched, pack.ray_index, pack.step_index)
-    rgb, raw_density = field(pack.ray_index, t)
+    if config.compaction == "packed":
+        rgb, raw_density = evaluate_in_pieces(
+            field, pack.ray_index, t, pack.valid, config.train_piece_samples
+        )
+    else:  # Slots per ray: the used ones are not first.
+        rgb, raw_density = field(pack.ray_index, t)
     density = rendering.density_from_raw(raw_density, density_noise)
     step_length = marched.step_length
     if stride is not None:
@@ -312,7 +324,7 @@ def render_rounds(
     a transmittance still above EARLY_STOP_TRANSMITTANCE), packs the kept steps of
     whole blocks into round_samples slots (rays that do not fit wait for a later
     round), evaluates them piece_samples at a time up to the last used slot
-    (_evaluate_in_pieces) and composites them behind what the ray has gathered so
+    (evaluate_in_pieces) and composites them behind what the ray has gathered so
     far. The loop ends when no ray is open; each round advances at least the first
     open ray, so it ends. Only the blocks are ranked, not every march step: empty
     blocks cost one test each.
@@ -328,7 +340,6 @@ def render_rounds(
     counts = jnp.sum(occupied_blocks, axis=-1, dtype=jnp.int32)
     budget = max(window, min(batch * window, round_samples))
     piece = min(budget, piece_samples)
-    budget = -(-budget // piece) * piece
     rows = jnp.arange(batch)
 
     def is_open(position, optical_depth):
@@ -347,7 +358,7 @@ def render_rounds(
         packed_rows = jnp.minimum(pack.ray_index, batch - 1)
         steps = block[packed_rows] * window + pack.step_index
         t = packed_distances(marched, pack.ray_index, steps)
-        rgb, raw_density = _evaluate_in_pieces(field, pack, t, piece)
+        rgb, raw_density = evaluate_in_pieces(field, pack.ray_index, t, pack.valid, piece)
         composite = rendering.composite_packed(
             rgb,
             rendering.density_from_raw(raw_density),

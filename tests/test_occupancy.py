@@ -102,16 +102,19 @@ def test_all_occupied_march_equals_dense_quadrature_forward_and_gradients():
         result = _dense_reference(theta, rays, marched, config)
         return result.rgb, result.acc
 
-    def packed(theta, compaction):
-        cfg = dataclasses.replace(config, compaction=compaction)
+    def packed(theta, compaction, piece=0):
+        cfg = dataclasses.replace(config, compaction=compaction, train_piece_samples=piece)
         result = marching.train_pass(_analytic_field(theta, rays), rays, occupied, cfg, jitter)
         return result.rgb, result.acc, result.fits
 
     theta = _theta()
     dense_rgb, dense_acc = jax.jit(dense)(theta)
     assert float(dense_acc.max()) > 0.5  # Some rays gather real opacity.
-    for compaction in ("packed", "per_ray"):
-        rgb, acc, fits = jax.jit(packed, static_argnums=1)(theta, compaction)
+    # Pieces of 256 slots of the 3072: the used slots end in the 5th piece, the 7 after
+    # it are skipped forward and backward.
+    assert 4 * 256 < int(jnp.sum(marched.keep)) <= 5 * 256
+    for compaction, piece in (("packed", 0), ("per_ray", 0), ("packed", 256)):
+        rgb, acc, fits = jax.jit(packed, static_argnums=(1, 2))(theta, compaction, piece)
         assert bool(jnp.all(fits))
         np.testing.assert_allclose(rgb, dense_rgb, atol=2e-5)
         np.testing.assert_allclose(acc, dense_acc, atol=2e-5)
@@ -120,8 +123,8 @@ def test_all_occupied_march_equals_dense_quadrature_forward_and_gradients():
             rgb, acc = dense(theta)
             return jnp.sum(rgb**2) + jnp.sum(acc)
 
-        def loss_packed(theta, compaction=compaction):
-            rgb, acc, _ = packed(theta, compaction)
+        def loss_packed(theta, compaction=compaction, piece=piece):
+            rgb, acc, _ = packed(theta, compaction, piece)
             return jnp.sum(rgb**2) + jnp.sum(acc)
 
         if compaction == "per_ray":  # The same compositor: its gradients are checked once.
@@ -165,16 +168,14 @@ def test_render_rounds_equal_one_pass_up_to_early_termination():
 def test_pieces_evaluate_the_used_slots_and_no_piece_past_them():
     # 5 used slots of 16, pieces of 4: slots 0-7 are evaluated, 8-15 left at zero.
     valid = jnp.arange(16) < 5
-    pack = sampling.PackedSamples(
-        jnp.where(valid, jnp.arange(16) // 2, 16), jnp.zeros(16, jnp.int32), valid, None
-    )
+    ray_index = jnp.where(valid, jnp.arange(16) // 2, 16)
     t = jnp.arange(16, dtype=jnp.float32) + 1.0
 
     def field(ray_index, t):
         return jnp.stack([t, 2 * t, ray_index.astype(jnp.float32)], -1), -t
 
-    rgb, raw = jax.jit(lambda: marching._evaluate_in_pieces(field, pack, t, 4))()
-    expected_rgb, expected_raw = field(pack.ray_index, t)
+    rgb, raw = jax.jit(lambda: marching.evaluate_in_pieces(field, ray_index, t, valid, 4))()
+    expected_rgb, expected_raw = field(ray_index, t)
     evaluated = np.arange(16) < 8
     np.testing.assert_array_equal(rgb[evaluated], expected_rgb[evaluated])
     np.testing.assert_array_equal(raw[evaluated], expected_raw[evaluated])
