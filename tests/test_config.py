@@ -84,7 +84,7 @@ def test_rendering_reads_none_of_the_train_step_only_fields(tiny_config, sampler
         adam_eps=0.1, seed=9, density_noise=2.0, grid_update_every=3, grid_update_cells=5,
         grid_update_occupied_cells=6,
         grid_warmup_steps=4, grid_decay=0.5, samples_per_ray=3, cull_samples_per_ray=2,
-        max_samples_per_ray=2, compaction="per_ray",
+        max_samples_per_ray=2, compaction="per_ray", train_piece_samples=4,
     )  # fmt: skip
     unchanged = [f for f in config_lib._TRAIN_STEP_ONLY if getattr(changed, f) == getattr(base, f)]
     assert unchanged == []
