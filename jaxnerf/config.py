@@ -570,8 +570,8 @@ class Config:
         return cls(**values)
 
 
-# The built-in scene's preset: the README's first command, 7 min 21 s on the slower
-# 2-core CPU with its evaluation (28.94 dB on the 16 test views; the hierarchical
+# The built-in scene's preset: the README's first command, 4 min 7 s on the slower
+# 2-core CPU with its evaluation (28.97 dB on the 16 test views; the hierarchical
 # sampler's demo, experiments/demo_hierarchical.flags, reached 22.3 dB in 5.6 minutes).
 # experiments/demo.flags holds the same values (a test keeps them equal).
 DEMO_PRESET: dict[str, Any] = {
@@ -584,6 +584,7 @@ DEMO_PRESET: dict[str, Any] = {
     "march_steps": 384,
     "samples_per_ray": 7,
     "max_samples_per_ray": 24,
+    "train_piece_samples": 1024,
     "random_background": True,
     "batch_size": 1024,
     "net_depth": 4,
