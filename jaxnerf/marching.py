@@ -259,6 +259,8 @@ def train_pass(
     density_field: the network's density alone, for the culling pass of
       config.cull_samples_per_ray.
     phase: [batch] uniform draws for the thinning, or None (the middle of each stride).
+    With packed compaction the network sees the budget config.train_piece_samples at a
+    time, up to its last used slot (evaluate_in_pieces).
     """
     batch = rays.origins.shape[0]
     marched = march(rays, occupied, config, jitter)
@@ -339,7 +341,6 @@ def render_rounds(
     table = table.reshape(batch, num_blocks)
     counts = jnp.sum(occupied_blocks, axis=-1, dtype=jnp.int32)
     budget = max(window, min(batch * window, round_samples))
-    piece = min(budget, piece_samples)
     rows = jnp.arange(batch)
 
     def is_open(position, optical_depth):
@@ -358,7 +359,9 @@ def render_rounds(
         packed_rows = jnp.minimum(pack.ray_index, batch - 1)
         steps = block[packed_rows] * window + pack.step_index
         t = packed_distances(marched, pack.ray_index, steps)
-        rgb, raw_density = evaluate_in_pieces(field, pack.ray_index, t, pack.valid, piece)
+        rgb, raw_density = evaluate_in_pieces(
+            field, pack.ray_index, t, pack.valid, piece_samples
+        )
         composite = rendering.composite_packed(
             rgb,
             rendering.density_from_raw(raw_density),

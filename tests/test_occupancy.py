@@ -166,7 +166,8 @@ def test_render_rounds_equal_one_pass_up_to_early_termination():
 
 
 def test_pieces_evaluate_the_used_slots_and_no_piece_past_them():
-    # 5 used slots of 16, pieces of 4: slots 0-7 are evaluated, 8-15 left at zero.
+    # 5 used slots of 16, pieces of 3 (the last one padded): slots 0-5 are evaluated,
+    # 6-15 left at zero.
     valid = jnp.arange(16) < 5
     ray_index = jnp.where(valid, jnp.arange(16) // 2, 16)
     t = jnp.arange(16, dtype=jnp.float32) + 1.0
@@ -174,9 +175,10 @@ def test_pieces_evaluate_the_used_slots_and_no_piece_past_them():
     def field(ray_index, t):
         return jnp.stack([t, 2 * t, ray_index.astype(jnp.float32)], -1), -t
 
-    rgb, raw = jax.jit(lambda: marching.evaluate_in_pieces(field, ray_index, t, valid, 4))()
+    rgb, raw = jax.jit(lambda: marching.evaluate_in_pieces(field, ray_index, t, valid, 3))()
     expected_rgb, expected_raw = field(ray_index, t)
-    evaluated = np.arange(16) < 8
+    assert rgb.shape == (16, 3) and raw.shape == (16,)
+    evaluated = np.arange(16) < 6
     np.testing.assert_array_equal(rgb[evaluated], expected_rgb[evaluated])
     np.testing.assert_array_equal(raw[evaluated], expected_raw[evaluated])
     assert not np.any(rgb[~evaluated]) and not np.any(raw[~evaluated])
