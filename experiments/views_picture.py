@@ -25,10 +25,13 @@ from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.export.images import to_uint8
 from jaxnerf.scenes import datasets
 
-flags.DEFINE_string("train_dir", "", "A run folder with an evaluation of the test split.")
-flags.DEFINE_list("views", ["0", "1", "2"], "Test views to show, by index.")
-flags.DEFINE_string("out", "", "The PNG to write (its .json goes beside it).")
-flags.DEFINE_string("data_dir", "", "The scene, if not where config.json says.")
+
+def define_flags() -> None:
+    """The flags, defined only when run as a script (tests import the module)."""
+    flags.DEFINE_string("train_dir", "", "A run folder with an evaluation of the test split.")
+    flags.DEFINE_list("views", ["0", "1", "2"], "Test views to show, by index.")
+    flags.DEFINE_string("out", "", "The PNG to write (its .json goes beside it).")
+    flags.DEFINE_string("data_dir", "", "The scene, if not where config.json says.")
 
 
 def picture(truths: list[np.ndarray], renders: list[np.ndarray], depths: list[np.ndarray]):
@@ -89,4 +92,5 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(lambda argv: run_main(main, argv))
