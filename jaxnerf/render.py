@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import pathlib
 import time
+import warnings
 
 import imageio.v3 as iio
 import numpy as np
@@ -101,6 +102,12 @@ def ffmpeg_available() -> bool:
     return True
 
 
+def even_sided(stack: np.ndarray) -> np.ndarray:
+    """[N, H, W, C] -> [N, H + H % 2, W + W % 2, C]: an odd side padded by its edge."""
+    pad = ((0, 0), (0, stack.shape[1] % 2), (0, stack.shape[2] % 2)) + ((0, 0),) * (stack.ndim - 3)
+    return np.pad(stack, pad, mode="edge")
+
+
 def _write_mp4s(out_dir: pathlib.Path, stacks: dict[str, np.ndarray], fps: int) -> bool:
     """Writes <key>.mp4 per stack; returns whether it did. Only a missing
     plugin is passed over (the GIFs and frames are there); any other failure of the write
@@ -112,7 +119,12 @@ def _write_mp4s(out_dir: pathlib.Path, stacks: dict[str, np.ndarray], fps: int) 
     for key, stack in stacks.items():
         path = out_dir / f"{key}.mp4"
         try:
-            iio.imwrite(path, stack, fps=fps, plugin="FFMPEG")
+            # H.264 in yuv420p needs even sides; imageio would otherwise resize every
+            # frame to a multiple of 16 (and warn), so an odd side gets one copied edge row.
+            with warnings.catch_warnings():
+                # JAX warns of any fork; imageio's ffmpeg child execs at once, which is safe.
+                warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
+                iio.imwrite(path, even_sided(stack), fps=fps, plugin="FFMPEG", macro_block_size=1)
         except (OSError, RuntimeError, ValueError) as e:
             raise OutputError(
                 f"Writing {path} failed ({e}); the frames and GIFs beside it are written."

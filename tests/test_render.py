@@ -38,6 +38,7 @@ def test_frames_are_render_image_of_the_path_and_gifs_hold_them(tiny_run):
             assert np.abs(gif[..., :3] / 255.0 - np.clip(png, 0, 1)).mean() < 0.03
 
 
+@pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # reading MP4s starts ffmpeg
 def test_mp4s_hold_the_frames_and_a_failed_write_is_an_error_naming_the_file(
     tiny_run, monkeypatch
 ):
@@ -45,6 +46,13 @@ def test_mp4s_hold_the_frames_and_a_failed_write_is_an_error_naming_the_file(
     assert render.ffmpeg_available()  # The test extra installs imageio[ffmpeg].
     out = render.render_path(cfg, state.params, 2, num_frames=3, fps=5)
     assert len(list(iio.imiter(out / "rgb.mp4", plugin="FFMPEG"))) == 3
+    # Odd sides (the half-size fern's 189 rows) give video frames one edge row larger,
+    # not resized ones.
+    odd = np.arange(2 * 5 * 7 * 3, dtype=np.uint8).reshape(2, 5, 7, 3)
+    even = render.even_sided(odd)
+    assert even.shape == (2, 6, 8, 3)
+    np.testing.assert_array_equal(even[:, :5, :7], odd)
+    np.testing.assert_array_equal(even[:, 5, :7], odd[:, 4])
     real_imwrite = iio.imwrite
 
     def full_disk(path, *args, **kwargs):
