@@ -24,6 +24,8 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import pathlib
+import sys
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -43,9 +45,18 @@ from jaxnerf.training.stop_request import StopRequest, StopWithNothingToSave
 from jaxnerf.viewer import live_view
 
 
+def underlying_preset(data_dir: str, argv: Sequence[str]) -> dict | None:
+    """The demo preset beneath the flags when the command names neither a scene nor a
+    flagfile (`python -m jaxnerf.train` alone), else None: a flagfile is a whole preset,
+    and the demo's values beneath it would mix two (the demo's occupancy settings under
+    a hierarchical preset). absl expands --flagfile before parsing, so argv tells."""
+    named_flagfile = any(arg.lstrip("-").startswith("flagfile") for arg in argv[1:])
+    return None if data_dir or named_flagfile else config_lib.DEMO_PRESET
+
+
 def resolve_config() -> Config:
-    """The run's config: flags, the demo preset without --data_dir, a fresh train_dir."""
-    preset = None if flags.FLAGS.data_dir else config_lib.DEMO_PRESET
+    """The run's config: flags, the demo preset for the bare command, a fresh train_dir."""
+    preset = underlying_preset(flags.FLAGS.data_dir, sys.argv)
     config = config_lib.config_from_flags(preset, bounds_reader_of=datasets.bounds_reader_of)
     devices.initialize(config)
     devices.quiet_unless_main_process()
@@ -56,7 +67,8 @@ def resolve_config() -> Config:
         )
     if not config.data_dir:
         data_dir = builtin.builtin_scene_dir()
-        print(f"No --data_dir: using the built-in scene at {data_dir} with the demo preset.")
+        settings = "the demo preset" if preset else "the flagfile's settings"
+        print(f"No --data_dir: using the built-in scene at {data_dir} with {settings}.")
         config = dataclasses.replace(config, data_dir=str(data_dir))
     if not config.train_dir:
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")

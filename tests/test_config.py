@@ -189,3 +189,18 @@ def test_every_integer_field_has_a_minimum_or_its_own_check():
         if type(f.default) is int and f.metadata["minimum"] is None
     }
     assert unbounded == own_checks
+
+
+def test_the_demo_preset_lies_beneath_the_bare_command_only():
+    from jaxnerf import train
+
+    demo = config_lib.DEMO_PRESET
+    assert train.underlying_preset("", ["train"]) == demo
+    assert train.underlying_preset("", ["train", "--max_steps=5"]) == demo
+    assert train.underlying_preset("", ["train", "--flagfile=experiments/demo.flags"]) is None
+    assert train.underlying_preset("", ["train", "-flagfile", "x.flags"]) is None
+    assert train.underlying_preset("runs/scene", ["train"]) is None
+    # What it keeps apart: a hierarchical preset over the demo's occupancy settings.
+    hierarchical = config_lib.read_flagfile(REPO_ROOT / "experiments" / "demo_hierarchical.flags")
+    with pytest.raises(ConfigError, match="random_background"):
+        Config(**{**demo, **hierarchical}).validate()
