@@ -74,39 +74,42 @@ from jaxnerf.nerf import model, rays, reference
 from jaxnerf.runs import run_folder
 from jaxnerf.training import train_step
 
-flags.DEFINE_list("presets", ["blender_paper", "blender_cpu"], "Presets in experiments/.")
-flags.DEFINE_integer("batch_size", 1024, "Rays per train step for the timing.")
-flags.DEFINE_integer("steps", 5, "Timed train steps per preset (after one warm-up).")
-flags.DEFINE_integer("render_size", 200, "Rendered image side, in pixels.")
-flags.DEFINE_integer("render_repeats", 1, "Timed renders per preset.")
-flags.DEFINE_list("memory_batch_sizes", ["1024", "4096"], "Batch sizes for the memory check.")
-flags.DEFINE_string("memory_preset", "blender_paper", "Preset for the memory check.")
-flags.DEFINE_bool("child_rss", True, "Measure peak RSS in a child process per batch size.")
-flags.DEFINE_bool("plain", True, "Also time the plain step of jaxnerf/nerf/reference.py.")
-flags.DEFINE_bool("mixed", True, "Also time the train step with --mixed_precision.")
-flags.DEFINE_string("out", "benchmark.json", "Where to write the figures.")
-flags.DEFINE_list(
-    "runs", [], "Train dirs of trained runs: compare their samplers (train step, render)."
-)
-flags.DEFINE_list(
-    "compactions",
-    [],
-    "With --runs: time the train step of occupancy runs with each of these --compaction "
-    "values (packed, per_ray) instead of the run's own.",
-)
-flags.DEFINE_bool(
-    "paper_network",
-    True,
-    "With --runs: also render the first occupancy run's test view with its grid and the "
-    "paper's network (an upper bound of that network's render time on the grid).",
-)
-flags.DEFINE_integer(
-    "encoding_points", 65536, "Points per call of the encoding and network timings (0: none)."
-)
-flags.DEFINE_string("encoding_preset", "blender_cpu_hash", "The hash encoding's preset.")
-flags.DEFINE_string("mlp_preset", "blender_cpu_occupancy", "The positional network's preset.")
-flags.DEFINE_integer("encoding_repeats", 5, "Timed calls per encoding figure.")
-flags.DEFINE_string("_memory_child", "", "Internal: run one memory probe 'preset:batch'.")
+
+def define_flags() -> None:
+    """The flags, defined only when run as a script (tests import the module)."""
+    flags.DEFINE_list("presets", ["blender_paper", "blender_cpu"], "Presets in experiments/.")
+    flags.DEFINE_integer("batch_size", 1024, "Rays per train step for the timing.")
+    flags.DEFINE_integer("steps", 5, "Timed train steps per preset (after one warm-up).")
+    flags.DEFINE_integer("render_size", 200, "Rendered image side, in pixels.")
+    flags.DEFINE_integer("render_repeats", 1, "Timed renders per preset.")
+    flags.DEFINE_list("memory_batch_sizes", ["1024", "4096"], "Batch sizes for the memory check.")
+    flags.DEFINE_string("memory_preset", "blender_paper", "Preset for the memory check.")
+    flags.DEFINE_bool("child_rss", True, "Measure peak RSS in a child process per batch size.")
+    flags.DEFINE_bool("plain", True, "Also time the plain step of jaxnerf/nerf/reference.py.")
+    flags.DEFINE_bool("mixed", True, "Also time the train step with --mixed_precision.")
+    flags.DEFINE_string("out", "benchmark.json", "Where to write the figures.")
+    flags.DEFINE_list(
+        "runs", [], "Train dirs of trained runs: compare their samplers (train step, render)."
+    )
+    flags.DEFINE_list(
+        "compactions",
+        [],
+        "With --runs: time the train step of occupancy runs with each of these --compaction "
+        "values (packed, per_ray) instead of the run's own.",
+    )
+    flags.DEFINE_bool(
+        "paper_network",
+        True,
+        "With --runs: also render the first occupancy run's test view with its grid and the "
+        "paper's network (an upper bound of that network's render time on the grid).",
+    )
+    flags.DEFINE_integer(
+        "encoding_points", 65536, "Points per call of the encoding and network timings (0: none)."
+    )
+    flags.DEFINE_string("encoding_preset", "blender_cpu_hash", "The hash encoding's preset.")
+    flags.DEFINE_string("mlp_preset", "blender_cpu_occupancy", "The positional network's preset.")
+    flags.DEFINE_integer("encoding_repeats", 5, "Timed calls per encoding figure.")
+    flags.DEFINE_string("_memory_child", "", "Internal: run one memory probe 'preset:batch'.")
 
 
 def _ungrouped(config: config_lib.Config, rays_at_once: int) -> config_lib.Config:
@@ -424,4 +427,5 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)

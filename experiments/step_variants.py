@@ -28,11 +28,16 @@ from jaxnerf.config import Config
 from jaxnerf.runs import run_folder
 from jaxnerf.training import ray_store, train_step
 
-flags.DEFINE_string("run", None, "A trained run's folder (its train_dir).")
-flags.DEFINE_multi_string("variant", [], "field=value[,field=value...]; repeatable.")
-flags.DEFINE_integer("steps", 48, "Steps per round (a multiple of the grid update period).")
-flags.DEFINE_integer("repeats", 2, "Rounds per variant.")
-flags.DEFINE_string("data_dir", None, "The scene, if it moved since training.")
+
+def define_flags() -> None:
+    """The flags, defined only when run as a script (tests import the module)."""
+    flags.DEFINE_string("run", None, "A trained run's folder (its train_dir).")
+    flags.DEFINE_multi_string("variant", [], "field=value[,field=value...]; repeatable.")
+    flags.DEFINE_integer("steps", 48, "Steps per round (a multiple of the grid update period).")
+    flags.DEFINE_integer("repeats", 2, "Rounds per variant.")
+    flags.DEFINE_string("data_dir", None, "The scene, if it moved since training.")
+
+
 FLAGS = flags.FLAGS
 
 
@@ -90,5 +95,6 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
+    define_flags()
     flags.mark_flag_as_required("run")
     app.run(lambda argv: errors.run_main(main, argv))

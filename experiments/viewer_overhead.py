@@ -26,9 +26,13 @@ import tempfile
 
 from absl import app, flags
 
-flags.DEFINE_integer("steps", 100, "Training steps per run.")
-flags.DEFINE_integer("repeats", 2, "Runs of each kind.")
-flags.DEFINE_string("out", "viewer_overhead.json", "Where the results are written.")
+
+def define_flags() -> None:
+    """The flags, defined only when run as a script (tests import the module)."""
+    flags.DEFINE_integer("steps", 100, "Training steps per run.")
+    flags.DEFINE_integer("repeats", 2, "Runs of each kind.")
+    flags.DEFINE_string("out", "viewer_overhead.json", "Where the results are written.")
+
 
 CHROMIUM_FLAGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -106,4 +110,5 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)
