@@ -29,7 +29,8 @@ import imageio.v3 as iio
 import numpy as np
 from absl import app, flags
 
-from experiments.run_folders import newest_test_metrics
+from experiments.run_folders import newest_test_metrics, training_seconds
+from jaxnerf import devices
 from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.scenes import blender_reader, builtin, capture_layouts, ray_tracer
 
@@ -119,7 +120,7 @@ def train_all(out: pathlib.Path, seeds: list[int]) -> dict[str, list[dict]]:
             found = newest_test_metrics(run)
             if found is None:
                 raise ConfigError(f"{run} holds no test evaluation after training.")
-            results[scene].append(found[1])
+            results[scene].append({**found[1], "train_seconds": training_seconds(run)})
     return results
 
 
@@ -155,7 +156,21 @@ def report(out: pathlib.Path, results: dict[str, list[dict]], errors: dict, seed
         rows.append([scene, statistics.fmean(psnr), statistics.fmean(ssim), delta, len(psnr)])
     with (out / "capture_check.csv").open("w", newline="") as f:
         csv.writer(f).writerows([["poses", "psnr", "ssim", "delta_psnr", "seeds"], *rows])
-    return lines + [""]
+    return lines + ["", timing_line(results), ""]
+
+
+def timing_line(results: dict[str, list[dict]]) -> str:
+    """The runs' median training time and the machine their evaluations ran on."""
+    runs = [m for scene in SCENES for m in results[scene]]
+    seconds = [m["train_seconds"] for m in runs if m.get("train_seconds") is not None]
+    machines = sorted({devices.machine_line(m["machine"]) for m in runs if m.get("machine")})
+    where = "; ".join(machines) if machines else "a machine the runs did not record"
+    if not seconds:
+        return f"Trained on {where}; no training time recorded."
+    return (
+        f"Training took {statistics.median(seconds):.0f} s a run (median of {len(seconds)}; "
+        f"compilation in, validation renders out), on {where}."
+    )
 
 
 def define_flags() -> None:

@@ -77,3 +77,21 @@ def newest_test_metrics(run_dir: pathlib.Path) -> tuple[int, dict[str, Any]] | N
         ):
             return step, metrics
     return None
+
+
+def training_seconds(run_dir: pathlib.Path) -> float | None:
+    """The training time of the run's last attempt (metrics.jsonl's newest
+    attempt_seconds: compilation in, validation renders out), or None without one."""
+    seconds = None
+    try:
+        lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(row, dict) and is_finite_number(row.get("attempt_seconds")):
+            seconds = float(row["attempt_seconds"])
+    return seconds

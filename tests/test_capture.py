@@ -330,3 +330,25 @@ def test_check_prints_the_capture_report(orbit):
     shutil.copytree(root / "scene", root / "scene_copy")
     capture.prepare_out(root / "scene_copy")
     assert not any((root / "scene_copy").iterdir())
+
+
+def test_capture_check_reports_the_median_training_time_and_the_machine(tmp_path):
+    from experiments import capture_check
+
+    machine = {"cpu_model": "Some CPU", "cpu_cores": 2, "jax": "0.0.1"}
+    for k, scene in enumerate(capture_check.SCENES):
+        run = tmp_path / "runs" / f"{scene}_seed0"
+        (run / "eval_test_800").mkdir(parents=True)
+        metrics = {"psnr": 20.0 + k, "ssim": 0.5, "machine": machine}
+        (run / "eval_test_800" / "metrics.json").write_text(json.dumps(metrics))
+        # The newest attempt_seconds counts; a torn line and rows without one do not.
+        rows = [{"step": 400, "attempt_seconds": 5.0}, {"step": 800, "val_psnr": 19.0},
+                {"step": 800, "attempt_seconds": 10.0 * (k + 1)}]  # fmt: skip
+        text = "".join(json.dumps(row) + "\n" for row in rows)
+        (run / "metrics.jsonl").write_text(text + '{"step": 8')
+    results = capture_check.train_all(tmp_path, [0])
+    assert [m["train_seconds"] for m in results["true"]] == [20.0]
+    line = capture_check.timing_line(results)
+    assert "20 s a run (median of 3" in line and "Some CPU, 2 cores, jax 0.0.1" in line
+    (tmp_path / "runs" / "true_seed0" / "metrics.jsonl").unlink()
+    assert capture_check.train_all(tmp_path, [0])["true"][0]["train_seconds"] is None
