@@ -65,22 +65,6 @@ class Run:
     log: tuple[dict[str, Any], ...]
 
 
-def _log_rows(path: pathlib.Path) -> tuple[dict[str, Any], ...]:
-    rows = []
-    try:
-        text = (path / "metrics.jsonl").read_text()
-    except OSError:
-        return ()
-    for line in text.splitlines():
-        try:
-            row = json.loads(line)
-        except ValueError:
-            continue  # A line cut by a kill.
-        if isinstance(row, dict):
-            rows.append(row)
-    return tuple(rows)
-
-
 def read_runs(sweep_dirs: Sequence[str]) -> list[Run]:
     """The evaluated runs of the sweep folders. Raises ConfigError for a folder that is
     none or holds no runs."""
@@ -107,7 +91,7 @@ def read_runs(sweep_dirs: Sequence[str]) -> list[Run]:
                     ssim=float(metrics["ssim"]),
                     lpips=float(lpips) if lpips is not None else None,
                     samples_per_ray=metrics.get("samples_per_ray"),
-                    log=_log_rows(path),
+                    log=run_folders.log_rows(path),
                 )
             )
     return runs

@@ -79,19 +79,27 @@ def newest_test_metrics(run_dir: pathlib.Path) -> tuple[int, dict[str, Any]] | N
     return None
 
 
-def training_seconds(run_dir: pathlib.Path) -> float | None:
-    """The training time of the run's last attempt (metrics.jsonl's newest
-    attempt_seconds: compilation in, validation renders out), or None without one."""
-    seconds = None
+def log_rows(run_dir: pathlib.Path) -> tuple[dict[str, Any], ...]:
+    """The rows of the run's metrics.jsonl (none without one), skipping a line cut by a
+    kill."""
     try:
-        lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+        text = (run_dir / "metrics.jsonl").read_text()
     except OSError:
-        return None
-    for line in lines:
+        return ()
+    rows = []
+    for line in text.splitlines():
         try:
             row = json.loads(line)
         except ValueError:
             continue
-        if isinstance(row, dict) and is_finite_number(row.get("attempt_seconds")):
-            seconds = float(row["attempt_seconds"])
-    return seconds
+        if isinstance(row, dict):
+            rows.append(row)
+    return tuple(rows)
+
+
+def training_seconds(run_dir: pathlib.Path) -> float | None:
+    """The training time of the run's last attempt (metrics.jsonl's newest
+    attempt_seconds: compilation in, validation renders out), or None without one."""
+    seconds = [row["attempt_seconds"] for row in log_rows(run_dir)
+               if is_finite_number(row.get("attempt_seconds"))]  # fmt: skip
+    return float(seconds[-1]) if seconds else None
