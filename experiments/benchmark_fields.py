@@ -1,6 +1,7 @@
 """experiments/benchmark.py's encodings and networks alone, per point: the positional
-encoding, the hash encoding (its custom backward, jax's autodiff of it, a point-major
-gather), the networks and both fields whole, forward and with their gradients."""
+encoding (and the plain one with jnp.sin), the hash encoding (its custom backward, jax's
+autodiff of it, a point-major gather), the networks and both fields whole, forward and
+with their gradients."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from experiments.benchmark_timing import (
     preset_config,
 )
 from jaxnerf import config as config_lib
-from jaxnerf.nerf import encoding, hash_encoding, networks, rays
+from jaxnerf.nerf import encoding, hash_encoding, networks, rays, reference
 from jaxnerf.training import train_step
 
 
@@ -127,6 +128,14 @@ def time_networks(config: config_lib.Config, count: int, repeats: int) -> dict:
     )
     report["positional_encoding"] = _per_point(
         encode, lambda n: (points[:n],), count, repeats, None
+    )
+    # The same encoding with jnp.sin and jnp.cos per element (the plain reference's):
+    # why encoding.sin_cos exists, measured beside it on the machine at hand.
+    plain = functools.partial(
+        reference.encode, num_freqs=config.num_freqs_xyz, include_input=config.include_input
+    )
+    report["positional_encoding:jnp_sin"] = _per_point(
+        plain, lambda n: (points[:n],), count, repeats, None
     )
     encoded = encode(points)
 

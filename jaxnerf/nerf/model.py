@@ -19,8 +19,8 @@ from jaxnerf.nerf.rays import Rays
 
 # Samples evaluated together in one group on a CPU: a 256-wide activation of this
 # many samples (12 MiB) stays in the last-level cache, and the weight-gradient matmuls
-# still see a long contraction. Measured on a 2-core EPYC: 64 paper rays (192 samples
-# each) per group ran the paper's train step 1.4x as fast as the whole batch at once.
+# still see a long contraction: 64 paper rays (192 samples each) per group, against a
+# whole batch whose activations spill to memory (docs/performance.md, what bounds a step).
 CPU_SAMPLES_PER_GROUP = 12288
 
 

@@ -25,11 +25,10 @@ _WEIGHT_GRADIENT_BLOCKS = (1024, 512, 256, 128)
 def _weight_gradient(x: jnp.ndarray, g: jnp.ndarray) -> jnp.ndarray:
     """x^T g for x [rows, d_in], g [rows, d_out], as float32 [d_in, d_out].
 
-    In bfloat16, XLA:CPU runs this long contraction (thousands of rows) at a third of
-    its bfloat16 matmul rate; cut into blocks of rows, contracted as a batch and
-    summed, at two thirds (the mixed-precision paper step ran 1.3x as fast). In
-    float32 the blocks made the step slower, so float32 keeps the plain product
-    (both measured on a 2-core EPYC).
+    In bfloat16, XLA:CPU runs this long contraction (thousands of rows) well below its
+    bfloat16 matmul rate; cut into blocks of rows, contracted as a batch and summed,
+    it runs nearer that rate. In float32 the blocks made the step slower, so float32
+    keeps the plain product.
     """
     rows = x.shape[0]
     blocks = _WEIGHT_GRADIENT_BLOCKS if x.dtype == jnp.bfloat16 else ()
@@ -316,9 +315,9 @@ def glorot_uniform_params(key: jax.Array, shapes: Any) -> Params:
     of nn.initializers.glorot_uniform, and every bias 0.
 
     All kernels come from one uniform draw, sliced in the tree's order: Flax's init
-    draws each kernel with its own threefry hash, and XLA:CPU takes about 0.1 s to
-    compile each, so one network's init compiled in 2.9 s on the 2-core CPU (the
-    start of every training run, evaluation and test that builds a network).
+    draws each kernel with its own threefry hash, and XLA:CPU compiles each apart, a
+    cost paid at the start of every training run, evaluation and test that builds a
+    network.
     """
     leaves, treedef = jax.tree_util.tree_flatten(shapes)
     kernel_sizes = [leaf.size if leaf.ndim == 2 else 0 for leaf in leaves]
@@ -338,7 +337,7 @@ def glorot_uniform_params(key: jax.Array, shapes: Any) -> Params:
 
 
 # One program instead of the dozens of one-operation programs Flax's init compiles
-# when run op by op (seconds on a 2-core CPU).
+# when run op by op, each compiled apart.
 @functools.partial(jax.jit, static_argnames="config")
 def _init_params(key: jax.Array, config: Config) -> Params:
     mlp = make_mlp(config)

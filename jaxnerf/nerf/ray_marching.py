@@ -107,7 +107,7 @@ def march(
     offset = jnp.full(t_start.shape, 0.5, jnp.float32) if jitter is None else jitter
     # Steps k inside [t_start, t_end) are those with k + offset < (t_end - t_start) /
     # step_t: one count per ray, not a test per step (that, and the box test per
-    # step, made the render's march 1.7x slower). A miss (t_end <= t_start, or nan)
+    # step, made the render's march markedly slower). A miss (t_end <= t_start, or nan)
     # counts 0; a point rounded just outside the box reads its nearest cell.
     inside = jnp.ceil((t_end - t_start) / step_t - offset)
     inside = jnp.clip(jnp.where(jnp.isnan(inside), 0.0, inside), 0, num_steps).astype(jnp.int32)

@@ -116,14 +116,14 @@ def init_state(config: Config) -> TrainState:
 def state_shapes(config: Config) -> TrainState:
     """init_state(config) as jax.ShapeDtypeStructs on the default device, computed by
     tracing alone: the template a restore needs, without compiling the init program
-    (0.5-0.7 s at the start of every evaluation, render and export on a 2-core CPU)."""
+    (a compile that would otherwise start every evaluation, render and export)."""
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     shapes = jax.eval_shape(lambda: init_state(config))
     return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=device), shapes)
 
 
 # One program, rather than the dozens of one-operation programs that running Flax's
-# init op by op compiles (5.7 s of a short run's start on the 2-core CPU).
+# init op by op compiles, each of them apart, at the start of every run.
 @functools.partial(jax.jit, static_argnames="config")
 def _init_state(config: Config) -> TrainState:
     init_key, _ = jax.random.split(jax.random.key(config.seed))
