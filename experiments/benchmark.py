@@ -57,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
+from experiments import run_folders
 from experiments.benchmark_fields import time_encodings
 from experiments.benchmark_samplers import compare_samplers
 from experiments.benchmark_timing import (
@@ -70,6 +71,7 @@ from experiments.benchmark_timing import (
 )
 from jaxnerf import config as config_lib
 from jaxnerf import devices
+from jaxnerf.errors import run_main
 from jaxnerf.nerf import model, rays, reference
 from jaxnerf.runs import run_folder
 from jaxnerf.training import train_step
@@ -393,7 +395,11 @@ def main(argv: list[str]) -> None:
     if FLAGS.runs:
         run_folder.quiet_library_logs()  # Orbax logs each restore at INFO.
         report["samplers"] = compare_samplers(
-            FLAGS.runs, FLAGS.steps, FLAGS.render_repeats, FLAGS.compactions, FLAGS.paper_network
+            run_folders.folder_list(FLAGS.runs),
+            FLAGS.steps,
+            FLAGS.render_repeats,
+            FLAGS.compactions,
+            FLAGS.paper_network,
         )
         if not FLAGS["presets"].present:  # The comparison alone.
             write_report(report, FLAGS.out)
@@ -428,4 +434,4 @@ def main(argv: list[str]) -> None:
 
 if __name__ == "__main__":
     define_flags()
-    app.run(main)
+    app.run(lambda argv: run_main(main, argv))

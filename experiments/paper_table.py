@@ -345,7 +345,7 @@ def main(argv: list[str]) -> None:
     if not FLAGS.out and len(sweep_dirs) != 1:
         raise ConfigError("Give --out=DIR: where to write the tables.")
     out = pathlib.Path(FLAGS.out or sweep_dirs[0])
-    records = find_runs(sweep_dirs, FLAGS.runs)
+    records = find_runs(sweep_dirs, run_folders.folder_list(FLAGS.runs))
     written = write_report(records, out)
     evaluated = sum(r.metrics is not None for r in records)
     names = ", ".join(str(p) for p in written)

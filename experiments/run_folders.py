@@ -30,6 +30,25 @@ def variant_label(run_dir: pathlib.Path) -> str | None:
     return None
 
 
+def folder_list(pieces: list[str]) -> list[str]:
+    """A list flag's values as folders: absl splits at every comma, and a sweep's run
+    folders have commas in their names ('variant=no_h,seed=0__1a2b3c4d'), so pieces are
+    joined back wherever together, and not apart, they name an existing folder.
+    ['a', 'variant=x', 'seed=0__12', 'b'] -> ['a', 'variant=x,seed=0__12', 'b'] when that
+    folder exists; pieces that name none stay apart (their reader says so)."""
+    folders, start = [], 0
+    while start < len(pieces):
+        end = start + 1
+        if not pathlib.Path(pieces[start]).expanduser().exists():
+            for stop in range(start + 2, len(pieces) + 1):
+                if pathlib.Path(",".join(pieces[start:stop])).expanduser().is_dir():
+                    end = stop
+                    break
+        folders.append(",".join(pieces[start:end]))
+        start = end
+    return folders
+
+
 def sweep_run_dirs(sweep_dir: str) -> list[pathlib.Path]:
     """The run folders (those holding a config.json) of --sweep_dir, by name; ConfigError
     for a folder that is none or holds no runs."""

@@ -26,6 +26,8 @@ import tempfile
 
 from absl import app, flags
 
+from jaxnerf.errors import run_main
+
 
 def define_flags() -> None:
     """The flags, defined only when run as a script (tests import the module)."""
@@ -111,4 +113,4 @@ def main(argv: list[str]) -> None:
 
 if __name__ == "__main__":
     define_flags()
-    app.run(main)
+    app.run(lambda argv: run_main(main, argv))

@@ -310,3 +310,23 @@ def test_an_encoding_sweep_keeps_hash_runs_out_of_the_papers_cells(tmp_path):
     assert f"`{root / 'encoding=hash,seed=0__00000001'}`: its setting is none" in md
     csv_rows = _read_csv(tmp_path / "out" / "ablation_differences.csv")
     assert sorted({r["encoding"] for r in csv_rows}) == ["hash", "positional"]
+
+
+def test_folder_list_joins_the_comma_pieces_of_a_sweep_run_folder(tmp_path):
+    from experiments import run_folders
+
+    sweep_run = tmp_path / "variant=no_h,seed=0__1a2b3c4d"
+    plain = tmp_path / "lego_cpu"
+    sweep_run.mkdir()
+    plain.mkdir()
+    # What absl's list flag makes of --runs=PLAIN,SWEEP_RUN,MISSING: split at every comma.
+    pieces = f"{plain},{sweep_run},{tmp_path / 'missing'}".split(",")
+    assert len(pieces) == 4
+    expected = [str(plain), str(sweep_run), str(tmp_path / "missing")]
+    assert run_folders.folder_list(pieces) == expected
+    # A piece that names a folder of its own stays one run.
+    (tmp_path / "variant=no_h").mkdir()
+    assert run_folders.folder_list(str(sweep_run).split(",")) == [
+        str(tmp_path / "variant=no_h"),
+        "seed=0__1a2b3c4d",
+    ]
