@@ -155,11 +155,32 @@ def cpu_model(cpuinfo: str | None = None) -> str:
     return platform.processor() or platform.machine() or "unknown CPU"
 
 
+def cpu_generation(cpuinfo: str) -> str:
+    """x86's "cpu family" and "model" numbers in /proc/cpuinfo's text, as 'family 26
+    model 2' ('' where it lists none): a virtual machine's model name can be as bare as
+    'AMD EPYC', the same for CPUs years apart, and the numbers tell them apart."""
+    numbers: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        name, _, value = line.partition(":")
+        if name.strip() in ("cpu family", "model") and value.strip().isdigit():
+            numbers.setdefault(name.strip(), value.strip())
+    if len(numbers) < 2:
+        return ""
+    return f"family {numbers['cpu family']} model {numbers['model']}"
+
+
 def machine() -> dict[str, Any]:
-    """What a timed figure ran on, to be written beside it: the CPU model, the cores
-    this process may use, jax's version and the devices."""
+    """What a timed figure ran on, to be written beside it: the CPU model, its family
+    and model numbers and whether it multiplies bfloat16 natively, the cores this
+    process may use, jax's version and the devices."""
+    try:
+        cpuinfo = CPUINFO.read_text()
+    except OSError:
+        cpuinfo = ""
     return {
-        "cpu_model": cpu_model(),
+        "cpu_model": cpu_model(cpuinfo),
+        "cpu_generation": cpu_generation(cpuinfo),
+        "cpu_bfloat16": cpu_has_bfloat16(cpuinfo),
         "cpu_cores": len(os.sched_getaffinity(0))
         if hasattr(os, "sched_getaffinity")
         else os.cpu_count(),
@@ -169,8 +190,14 @@ def machine() -> dict[str, Any]:
 
 
 def machine_line(info: dict[str, Any]) -> str:
-    """machine()'s dict as one line: 'AMD EPYC 7B13, 2 cores, jax 0.4.38'."""
-    return f"{info['cpu_model']}, {info['cpu_cores']} cores, jax {info['jax']}"
+    """machine()'s dict as one line: 'AMD EPYC (family 26 model 2, bfloat16), 2 cores,
+    jax 0.10.2' (records written before the family and bfloat16 were: the model alone)."""
+    details = [info["cpu_generation"]] if info.get("cpu_generation") else []
+    bfloat16 = info.get("cpu_bfloat16")
+    if bfloat16 is not None:
+        details.append("bfloat16" if bfloat16 else "no bfloat16")
+    model = f"{info['cpu_model']} ({', '.join(details)})" if details else info["cpu_model"]
+    return f"{model}, {info['cpu_cores']} cores, jax {info['jax']}"
 
 
 def replicated(mesh: Mesh) -> NamedSharding:

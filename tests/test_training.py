@@ -219,6 +219,15 @@ def test_the_machine_names_the_cpu_model():
     xeon = "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) CPU @ 2.20GHz\nflags\t\t: fpu\n"
     assert devices.cpu_model(xeon) == "Intel(R) Xeon(R) CPU @ 2.20GHz"
     assert devices.cpu_model("flags : fpu\n")  # No model name: the platform's, never empty.
+    epyc = "processor\t: 0\ncpu family\t: 26\nmodel\t\t: 2\nmodel name\t: AMD EPYC\n"
+    assert devices.cpu_generation(epyc) == "family 26 model 2"
+    assert devices.cpu_generation(xeon) == ""  # No numbers listed.
     info = devices.machine()
     assert info["cpu_cores"] >= 1 and info["jax"] == jax.__version__
     assert devices.machine_line(info).startswith(info["cpu_model"])
+    epyc_info = {"cpu_model": "AMD EPYC", "cpu_generation": "family 26 model 2",
+                 "cpu_bfloat16": True, "cpu_cores": 2, "jax": "0.10.2"}  # fmt: skip
+    line = "AMD EPYC (family 26 model 2, bfloat16), 2 cores, jax 0.10.2"
+    assert devices.machine_line(epyc_info) == line
+    older = {"cpu_model": "AMD EPYC", "cpu_cores": 2, "jax": "0.10.2"}  # An older record.
+    assert devices.machine_line(older) == "AMD EPYC, 2 cores, jax 0.10.2"
