@@ -361,3 +361,11 @@ def test_the_readme_demo_command_is_the_one_the_demo_test_runs():
     command = " ".join(words)
     assert "-m jaxnerf.train" in command, f"{name} does not run python -m jaxnerf.train"
     assert "--data_dir" not in command, f"{name} gives --data_dir: not the README's demo"
+
+
+def test_every_picture_and_record_in_docs_is_named_by_a_page():
+    # A picture no page shows is an old version's: it goes, or a page says what it is.
+    pages = "\n".join(page.read_text() for page in DOCS)
+    files = [p for p in sorted((REPO_ROOT / "docs").iterdir()) if p.is_file()]
+    unnamed = [p.name for p in files if p.suffix != ".md" and p.name not in pages]
+    assert not unnamed, f"docs/ holds files no page names: {unnamed}"
