@@ -39,7 +39,7 @@ def folder_list(pieces: list[str]) -> list[str]:
     folders, start = [], 0
     while start < len(pieces):
         end = start + 1
-        if not pathlib.Path(pieces[start]).expanduser().exists():
+        if not pathlib.Path(pieces[start]).expanduser().is_dir():
             for stop in range(start + 2, len(pieces) + 1):
                 if pathlib.Path(",".join(pieces[start:stop])).expanduser().is_dir():
                     end = stop

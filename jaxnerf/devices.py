@@ -123,14 +123,25 @@ def processes(mesh: Mesh) -> tuple[int, int]:
 BFLOAT16_CPU_FLAGS = ("avx512_bf16", "amx_bf16", "bf16")
 
 
+def _cpuinfo_fields(cpuinfo: str) -> list[tuple[str, str]]:
+    """/proc/cpuinfo's text as (name, value) pairs, one per 'name : value' line."""
+    pairs = []
+    for line in cpuinfo.splitlines():
+        name, _, value = line.partition(":")
+        pairs.append((name.strip(), value.strip()))
+    return pairs
+
+
+def _first_field(cpuinfo: str, name: str) -> str:
+    """The first non-empty value of the field `name` in /proc/cpuinfo's text ('' if none)."""
+    return next((v for n, v in _cpuinfo_fields(cpuinfo) if n == name and v), "")
+
+
 def cpu_has_bfloat16(cpuinfo: str) -> bool | None:
     """Whether the CPU that /proc/cpuinfo's text `cpuinfo` describes multiplies
     bfloat16 natively; None when the text lists no feature flags."""
-    flags: set[str] = set()
-    for line in cpuinfo.splitlines():
-        name, _, value = line.partition(":")
-        if name.strip() in ("flags", "Features"):
-            flags.update(value.split())
+    fields = _cpuinfo_fields(cpuinfo)
+    flags = {f for name, value in fields if name in ("flags", "Features") for f in value.split()}
     if not flags:
         return None
     return any(flag in flags for flag in BFLOAT16_CPU_FLAGS)
@@ -140,43 +151,36 @@ def cpu_has_bfloat16(cpuinfo: str) -> bool | None:
 CPUINFO = pathlib.Path("/proc/cpuinfo")
 
 
-def cpu_model(cpuinfo: str | None = None) -> str:
-    """The CPU's model name: /proc/cpuinfo's (or the text `cpuinfo`'s) "model name",
-    else what the platform module says."""
-    if cpuinfo is None:
-        try:
-            cpuinfo = CPUINFO.read_text()
-        except OSError:
-            cpuinfo = ""
-    for line in cpuinfo.splitlines():
-        name, _, value = line.partition(":")
-        if name.strip() == "model name" and value.strip():
-            return value.strip()
-    return platform.processor() or platform.machine() or "unknown CPU"
+def cpuinfo_text() -> str:
+    """CPUINFO's text, '' where it cannot be read (not Linux)."""
+    try:
+        return CPUINFO.read_text()
+    except OSError:
+        return ""
+
+
+def cpu_model(cpuinfo: str) -> str:
+    """The CPU's model name: /proc/cpuinfo's text's "model name", else what the
+    platform module says."""
+    named = _first_field(cpuinfo, "model name")
+    return named or platform.processor() or platform.machine() or "unknown CPU"
 
 
 def cpu_generation(cpuinfo: str) -> str:
     """x86's "cpu family" and "model" numbers in /proc/cpuinfo's text, as 'family 26
     model 2' ('' where it lists none): a virtual machine's model name can be as bare as
     'AMD EPYC', the same for CPUs years apart, and the numbers tell them apart."""
-    numbers: dict[str, str] = {}
-    for line in cpuinfo.splitlines():
-        name, _, value = line.partition(":")
-        if name.strip() in ("cpu family", "model") and value.strip().isdigit():
-            numbers.setdefault(name.strip(), value.strip())
-    if len(numbers) < 2:
+    family, model = _first_field(cpuinfo, "cpu family"), _first_field(cpuinfo, "model")
+    if not (family.isdigit() and model.isdigit()):
         return ""
-    return f"family {numbers['cpu family']} model {numbers['model']}"
+    return f"family {family} model {model}"
 
 
 def machine() -> dict[str, Any]:
     """What a timed figure ran on, to be written beside it: the CPU model, its family
     and model numbers and whether it multiplies bfloat16 natively, the cores this
     process may use, jax's version and the devices."""
-    try:
-        cpuinfo = CPUINFO.read_text()
-    except OSError:
-        cpuinfo = ""
+    cpuinfo = cpuinfo_text()
     return {
         "cpu_model": cpu_model(cpuinfo),
         "cpu_generation": cpu_generation(cpuinfo),

@@ -176,11 +176,7 @@ def slow_mixed_precision_warning(config: Config, mesh) -> str | None:
     it does not apply or the flags cannot be read)."""
     if not config.mixed_precision or mesh.devices.flat[0].platform != "cpu":
         return None
-    try:
-        native = devices.cpu_has_bfloat16(devices.CPUINFO.read_text())
-    except OSError:
-        return None
-    if native is not False:
+    if devices.cpu_has_bfloat16(devices.cpuinfo_text()) is not False:
         return None
     return (
         f"--mixed_precision on a CPU without bfloat16 instructions (none of "
