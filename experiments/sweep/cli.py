@@ -11,7 +11,9 @@ import sys
 
 from absl import flags, logging
 
-from experiments.sweep.plan import prepare
+from experiments.sweep.locks import SweepLease
+from experiments.sweep.plan import Plan, prepare
+from experiments.sweep.ray_backend import RayBackend, RayOptions, import_ray, parse_resources
 from experiments.sweep.report import write_results
 from experiments.sweep.runner import Sweeper
 from experiments.sweep.state import is_finished, write_json
@@ -57,6 +59,71 @@ def define_flags() -> None:
     flags.DEFINE_integer("eval_max_images", 0, "Test images evaluated per run (0: all).")
     flags.DEFINE_integer("parallel", 1, "Runs at a time (each its own processes).")
     flags.DEFINE_bool("dry_run", False, "List the runs and their state, then exit.")
+    flags.DEFINE_enum(
+        "backend",
+        "local",
+        ["local", "ray"],
+        "Where the runs' processes run: local (this machine, --parallel at a time) or "
+        "ray (each a task on a Ray cluster; pip install -e '.[ray]').",
+    )
+    flags.DEFINE_string(
+        "ray_address",
+        "local",
+        "--backend=ray: the cluster (host:port, or auto for the one `ray start` made "
+        "here), or local: a private cluster on this machine for the sweep's lifetime.",
+    )
+    flags.DEFINE_float(
+        "ray_cpus_per_run", 2, "--backend=ray: CPU cores of one run (its XLA threads)."
+    )
+    flags.DEFINE_float(
+        "ray_gpus_per_run",
+        -1,
+        "--backend=ray: GPUs of one run; -1: one where the cluster has GPUs, else none.",
+    )
+    flags.DEFINE_integer(
+        "ray_max_retries",
+        3,
+        "--backend=ray: times a run whose node is lost is started again elsewhere "
+        "(from its checkpoint); a run that fails by itself is not retried.",
+    )
+    flags.DEFINE_string(
+        "ray_resources",
+        "",
+        "--backend=ray: custom Ray resources of one run, NAME=AMOUNT,... (e.g. "
+        "lego_data=1 for nodes started with --resources='{\"lego_data\": 4}').",
+    )
+
+
+def _ray_options(FLAGS) -> RayOptions:
+    import_ray()  # Says how to install Ray before anything is planned.
+    if FLAGS.ray_cpus_per_run < 1 or FLAGS.ray_cpus_per_run != int(FLAGS.ray_cpus_per_run):
+        raise ConfigError(
+            f"--ray_cpus_per_run must be a whole number >= 1, got {FLAGS.ray_cpus_per_run}."
+        )
+    if FLAGS.ray_gpus_per_run < 0 and FLAGS.ray_gpus_per_run != -1:
+        raise ConfigError(f"--ray_gpus_per_run must be >= 0 or -1, got {FLAGS.ray_gpus_per_run}.")
+    if FLAGS.ray_max_retries < 0:
+        raise ConfigError(f"--ray_max_retries must be >= 0, got {FLAGS.ray_max_retries}.")
+    return RayOptions(
+        address=FLAGS.ray_address,
+        cpus_per_run=int(FLAGS.ray_cpus_per_run),
+        gpus_per_run=FLAGS.ray_gpus_per_run,
+        max_retries=FLAGS.ray_max_retries,
+        resources=parse_resources(FLAGS.ray_resources),
+    )
+
+
+def _run(plan: Plan, parallel: int, ray_options: RayOptions | None) -> dict[str, str]:
+    """Runs the plan on its backend; run name -> outcome."""
+    if ray_options is None:
+        return Sweeper(plan, parallel).run_all()
+    backend = RayBackend(plan, ray_options)
+    print(backend.connect(), flush=True)
+    try:
+        backend.check_storage()
+        return Sweeper(plan, backend=backend).run_all()
+    finally:
+        backend.close()
 
 
 def main(argv: list[str]) -> None:
@@ -66,6 +133,7 @@ def main(argv: list[str]) -> None:
         logging.set_verbosity(logging.WARNING)
     if FLAGS.parallel < 1:
         raise ConfigError(f"--parallel must be >= 1, got {FLAGS.parallel}.")
+    ray_options = _ray_options(FLAGS) if FLAGS.backend == "ray" else None
     plan = prepare(
         sweep_dir=FLAGS.sweep_dir,
         base=FLAGS.base,
@@ -84,11 +152,8 @@ def main(argv: list[str]) -> None:
     where = plan.data_dir
     if plan.scenes:
         where = f"{len(plan.scenes)} scenes ({plan.description['scene']})"
-    print(
-        f"Sweep of {len(plan.runs)} runs on {where} in {plan.sweep_dir} "
-        f"({FLAGS.parallel} at a time)",
-        flush=True,
-    )
+    how = f"{FLAGS.parallel} at a time" if ray_options is None else "on a Ray cluster"
+    print(f"Sweep of {len(plan.runs)} runs on {where} in {plan.sweep_dir} ({how})", flush=True)
     if FLAGS.dry_run:
         for i, run in enumerate(plan.runs, 1):
             state = "finished" if is_finished(run, plan.eval_max_images) else "to run"
@@ -98,11 +163,12 @@ def main(argv: list[str]) -> None:
         plan.sweep_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ConfigError(f"Cannot create --sweep_dir {plan.sweep_dir} ({e}).") from None
-    write_json(
-        plan.sweep_dir / "sweep.json",
-        {**plan.description, "command": command, "runs": [r.name for r in plan.runs]},
-    )
-    outcomes = Sweeper(plan, FLAGS.parallel).run_all()
+    with SweepLease(plan.sweep_dir, FLAGS.backend):
+        write_json(
+            plan.sweep_dir / "sweep.json",
+            {**plan.description, "command": command, "runs": [r.name for r in plan.runs]},
+        )
+        outcomes = _run(plan, FLAGS.parallel, ray_options)
     written, note = write_results(plan, command)
     counts = {o: list(outcomes.values()).count(o) for o in sorted(set(outcomes.values()))}
     print(

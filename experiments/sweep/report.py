@@ -205,8 +205,10 @@ def _md_comparisons(plan: Plan, summaries: Sequence[SettingSummary]) -> list[str
         psnr = c.differences[0]
         rows.append(
             [*c.setting]
-            + [seed_noise.format_difference(d, digits)
-               for d, digits in zip(c.differences, (2, 4, 4), strict=True)]  # fmt: skip
+            + [
+                seed_noise.format_difference(d, digits)
+                for d, digits in zip(c.differences, (2, 4, 4), strict=True)
+            ]  # fmt: skip
             + ["-" if paper is None else f"{paper:+.2f}"]
             + ["-" if psnr is None else psnr.verdict(paper)]
         )
@@ -223,8 +225,7 @@ def _md_comparisons(plan: Plan, summaries: Sequence[SettingSummary]) -> list[str
     ]
     if borrowed:
         lines += [
-            "Marked *: one side has one seed; the other side's standard deviation stands "
-            "in for it."
+            "Marked *: one side has one seed; the other side's standard deviation stands in for it."
         ]
     return lines
 

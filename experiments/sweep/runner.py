@@ -1,24 +1,31 @@
 """The runner: trains (or resumes) and evaluates a plan's runs as child processes.
 
-Sweeper works through the runs, --parallel at a time, each under a flock on its folder
-(_RunLock) that the children inherit, and turns Ctrl-C or SIGTERM into a checkpoint and
-a clean stop of the running trainers.
+Sweeper works through the runs and decides, for each, what to do (skip it, train or
+resume it, evaluate it) and what to record; a backend starts the child processes. The
+local backend (LocalBackend, here) runs them on this machine, --parallel at a time,
+each under a flock on its folder that the children inherit; the Ray backend
+(experiments/sweep/ray_backend.py) runs each as a Ray task on the node Ray picks. Either
+way Ctrl-C or SIGTERM becomes a checkpoint and a clean stop of the running trainers.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import datetime
-import os
 import pathlib
-import shlex
 import signal
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from concurrent import futures
+from typing import Any, Protocol
 
 from experiments.run_folders import is_finite_number, newest_test_metrics
+from experiments.sweep.child import child_env, run_logged
+from experiments.sweep.locks import RunLock
 from experiments.sweep.plan import Plan, Run
 from experiments.sweep.state import (
     STATUS_FILE,
@@ -31,41 +38,113 @@ from experiments.sweep.state import (
 )
 from jaxnerf import devices
 
-try:
-    import fcntl
-except ImportError:  # Windows has no flock: keeping one sweep per folder is then up to you.
-    fcntl = None
+
+@dataclasses.dataclass
+class ChildResult:
+    """How one child process went: its exit code and seconds; busy when another process
+    held the run's lock where the child was to start, started False when a stop request
+    came first (no child ran either way); the node and machine it ran on."""
+
+    returncode: int
+    seconds: float
+    busy: bool = False
+    started: bool = True
+    node: dict[str, Any] | None = None
+    machine: dict[str, Any] | None = None
 
 
-class _RunLock:
-    """An exclusive flock on <run_dir>/.lock, held while the sweep works on the run.
+class Backend(Protocol):
+    """Where a sweep's child processes run (LocalBackend, ray_backend.RayBackend)."""
 
-    The children inherit the descriptor, so the lock lasts until the sweep and its
-    trainer have both exited: a second sweep never trains a folder an orphan still uses.
-    """
+    name: str
 
-    def __init__(self, run_dir: pathlib.Path):
-        self.fd = os.open(run_dir / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
-        self.acquired = True
-        if fcntl is not None:
+    def workers(self, plan: Plan) -> int:
+        """How many runs the sweep works on at once."""
+
+    def hold(self, run: Run) -> contextlib.AbstractContextManager[Any]:
+        """The run's lock while the driver works on it; .acquired False when busy."""
+
+    def call(
+        self,
+        run: Run,
+        command: list[str],
+        log_path: pathlib.Path,
+        held: Any,
+        on_line: Callable[[str], None],
+    ) -> ChildResult:
+        """Runs one child of the run with its output in log_path."""
+
+    def interrupt(self, first: bool) -> int:
+        """Asks the running children to checkpoint and stop; how many were asked."""
+
+
+class LocalBackend:
+    """Children on this machine, `parallel` runs at a time, each under its run's flock."""
+
+    name = "local"
+
+    def __init__(self, sweep_dir: pathlib.Path, parallel: int = 1):
+        self.parallel = parallel
+        self.env = child_env(sweep_dir)
+        self.stopping = False
+        self._live: set[subprocess.Popen] = set()
+        self._live_lock = threading.Lock()
+
+    def workers(self, plan: Plan) -> int:
+        return self.parallel
+
+    def hold(self, run: Run) -> RunLock:
+        return RunLock(run.run_dir)
+
+    def call(
+        self,
+        run: Run,
+        command: list[str],
+        log_path: pathlib.Path,
+        held: RunLock,
+        on_line: Callable[[str], None],
+    ) -> ChildResult:
+        def start(popen: Callable[[], subprocess.Popen]) -> subprocess.Popen | None:
+            # Checked under the lock the signal handler takes, so no child starts
+            # unseen after a stop request.
+            with self._live_lock:
+                if self.stopping:
+                    return None
+                proc = popen()
+                self._live.add(proc)
+                return proc
+
+        proc_box: list[subprocess.Popen] = []
+        try:
+            returncode, seconds = run_logged(
+                command,
+                log_path,
+                env=self.env,
+                pass_fds=(held.fd,),
+                start=start,
+                on_start=proc_box.append,
+                on_line=on_line,
+            )
+        finally:
+            with self._live_lock:
+                self._live.difference_update(proc_box)
+        if not proc_box:  # A stop request came before the child could start.
+            return ChildResult(returncode, seconds, started=False)
+        # The times are this machine's: a sweep resumed elsewhere says so.
+        return ChildResult(returncode, seconds, machine=devices.machine())
+
+    def interrupt(self, first: bool) -> int:
+        with self._live_lock:
+            self.stopping = True
+            live = list(self._live)
+        # Children run in their own session, so only the sweep sees a terminal's Ctrl-C;
+        # one SIGTERM each makes a trainer checkpoint and exit, a second one stops it now.
+        for proc in live:
             try:
-                fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                self.acquired = False
-
-    def __enter__(self) -> _RunLock:
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        os.close(self.fd)
-
-
-def child_env(sweep_dir: pathlib.Path) -> dict[str, str]:
-    """The environment of train/eval: unbuffered output, a shared compilation cache."""
-    env = dict(os.environ)
-    env["PYTHONUNBUFFERED"] = "1"  # Progress lines reach the log as they are printed.
-    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(sweep_dir / "jax_cache"))
-    return env
+                proc.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        return len(live)
 
 
 def _elapsed(seconds: float) -> str:
@@ -73,15 +152,12 @@ def _elapsed(seconds: float) -> str:
 
 
 class Sweeper:
-    """Works through a plan's runs, `parallel` at a time, and stops them on a signal."""
+    """Works through a plan's runs on a backend and stops them on a signal."""
 
-    def __init__(self, plan: Plan, parallel: int = 1):
+    def __init__(self, plan: Plan, parallel: int = 1, backend: Backend | None = None):
         self.plan = plan
-        self.parallel = parallel
+        self.backend = backend or LocalBackend(plan.sweep_dir, parallel)
         self.stop = threading.Event()
-        self.env = child_env(plan.sweep_dir)
-        self._live: set[subprocess.Popen] = set()
-        self._live_lock = threading.Lock()
         self._print_lock = threading.Lock()
         self._start = time.monotonic()
 
@@ -102,7 +178,8 @@ class Sweeper:
         )
         previous = {sig: signal.signal(sig, self._interrupt) for sig in handled}
         try:
-            with futures.ThreadPoolExecutor(max_workers=self.parallel) as pool:
+            workers = max(1, self.backend.workers(self.plan))
+            with futures.ThreadPoolExecutor(max_workers=workers) as pool:
                 jobs = {
                     pool.submit(self.run_one, i + 1, run): run
                     for i, run in enumerate(self.plan.runs)
@@ -115,19 +192,11 @@ class Sweeper:
     def _interrupt(self, signum: int, frame: object) -> None:
         first = not self.stop.is_set()
         self.stop.set()
-        with self._live_lock:
-            live = list(self._live)
-        # Children run in their own session, so only the sweep sees a terminal's Ctrl-C;
-        # one SIGTERM each makes a trainer checkpoint and exit, a second one stops it now.
-        for proc in live:
-            try:
-                proc.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
+        asked = self.backend.interrupt(first)
         name = signal.Signals(signum).name
         if first:
             print(
-                f"{name}: stopping {len(live)} running process(es) after a checkpoint and "
+                f"{name}: stopping {asked} running process(es) after a checkpoint and "
                 "starting no more runs; re-run the same command to resume.",
                 flush=True,
             )
@@ -147,8 +216,8 @@ class Sweeper:
         if self.stop.is_set():
             return "not started"
         run.run_dir.mkdir(parents=True, exist_ok=True)
-        with _RunLock(run.run_dir) as lock:
-            if not lock.acquired:
+        with self.backend.hold(run) as held:
+            if not held.acquired:
                 self.say(index, run, f"busy: another process is working in {run.run_dir}")
                 return "busy"
             status = read_status(run)
@@ -156,7 +225,7 @@ class Sweeper:
             # Unrecorded until it is done: metrics.json may be replaced by then.
             status.pop("eval_max_images", None)
             work = self._evaluate_trained if status.get("trained") else self._train_and_evaluate
-            failure = work(index, run, status, lock.fd)
+            failure = work(index, run, status, held)
             if failure:
                 return failure
         metrics = read_eval(run)
@@ -175,7 +244,7 @@ class Sweeper:
         max_images = self.plan.eval_max_images
         return f"the first {max_images}" if max_images else "all"
 
-    def _train_and_evaluate(self, index: int, run: Run, status: dict, lock_fd: int) -> str | None:
+    def _train_and_evaluate(self, index: int, run: Run, status: dict, held: Any) -> str | None:
         """Trains (or resumes) the run and evaluates it at the end, recording both in
         status; None when done, else the outcome."""
         max_images = self.plan.eval_max_images
@@ -197,13 +266,15 @@ class Sweeper:
             f"--flagfile={flagfile}",
             "--allow_config_change",
         ]
-        returncode, seconds = self._call(index, run, command, log, lock_fd)
+        result = self._call(index, run, command, log, held)
+        if result.busy or not result.started:
+            return "busy" if result.busy else "not started"
+        returncode = result.returncode
         eval_seconds = _evaluation_seconds(run.run_dir) if returncode == 0 else 0.0
         # Every attempt counts towards the run's train time, a stopped one too.
-        status["train_seconds"] = status.get("train_seconds", 0.0) + seconds - eval_seconds
+        status["train_seconds"] = status.get("train_seconds", 0.0) + result.seconds - eval_seconds
         status["trained"] = returncode == 0
-        # The times above are this machine's: a sweep resumed elsewhere says so.
-        status["machine"] = devices.machine()
+        self._record_where(status, result, run)
         if returncode == 0:
             status.update(eval_seconds=eval_seconds, eval_max_images=max_images)
         write_json(run.run_dir / STATUS_FILE, status)
@@ -211,7 +282,7 @@ class Sweeper:
             return self._failed(index, run, returncode, log)
         return None
 
-    def _evaluate_trained(self, index: int, run: Run, status: dict, lock_fd: int) -> str | None:
+    def _evaluate_trained(self, index: int, run: Run, status: dict, held: Any) -> str | None:
         """Evaluates a run an earlier sweep trained but whose evaluation did not finish,
         recording it in status; None when done, else the outcome."""
         max_images = self.plan.eval_max_images
@@ -226,18 +297,34 @@ class Sweeper:
             f"--data_dir={run.config.data_dir}",
             f"--max_images={max_images}",
         ]
-        returncode, _ = self._call(index, run, command, log, lock_fd)
-        if returncode != 0:
+        result = self._call(index, run, command, log, held)
+        if result.busy or not result.started:
+            return "busy" if result.busy else "not started"
+        if result.returncode != 0:
             if not self.stop.is_set():
                 # Train again next time: on a complete run that is a quick no-op
                 # before its evaluation, and it restores a checkpoint the
                 # evaluation may have found missing.
                 status["trained"] = False
                 write_json(run.run_dir / STATUS_FILE, status)
-            return self._failed(index, run, returncode, log)
+            return self._failed(index, run, result.returncode, log)
         status.update(eval_seconds=_evaluation_seconds(run.run_dir), eval_max_images=max_images)
+        self._record_where(status, result, run)
         write_json(run.run_dir / STATUS_FILE, status)
         return None
+
+    @staticmethod
+    def _record_where(status: dict, result: ChildResult, run: Run) -> None:
+        """Records the machine (and the node, on a cluster) of the run's last attempt."""
+        machine = result.machine
+        if machine is None:
+            # A run on a node: its evaluation's own record, made by the child itself.
+            found = newest_test_metrics(run.run_dir)
+            machine = found[1].get("machine") if found else None
+        if machine is not None:
+            status["machine"] = machine
+        if result.node is not None:
+            status["node"] = result.node
 
     def _failed(self, index: int, run: Run, returncode: int, log: pathlib.Path) -> str:
         if self.stop.is_set():
@@ -249,41 +336,14 @@ class Sweeper:
         return "failed"
 
     def _call(
-        self, index: int, run: Run, command: list[str], log_path: pathlib.Path, lock_fd: int
-    ) -> tuple[int, float]:
-        """Runs a child with its output in log_path; returns (exit code, seconds)."""
-        start = time.monotonic()
-        with open(log_path, "a") as log:
-            stamp = datetime.datetime.now().isoformat(timespec="seconds")
-            log.write(f"# {stamp} $ {shlex.join(command)}\n")
-            log.flush()
-            with self._live_lock:
-                # Checked under the lock the signal handler takes, so no child starts
-                # unseen after a stop request.
-                if self.stop.is_set():
-                    return 130, 0.0, 0.0
-                proc = subprocess.Popen(
-                    command,
-                    stdout=subprocess.PIPE,
-                    stderr=subprocess.STDOUT,
-                    text=True,
-                    env=self.env,
-                    start_new_session=True,
-                    pass_fds=(lock_fd,),
-                )
-                self._live.add(proc)
-            try:
-                assert proc.stdout is not None
-                for line in proc.stdout:
-                    log.write(line)
-                    log.flush()
-                    if line.startswith(("step ", "[eval")):
-                        self.say(index, run, line.rstrip())
-                returncode = proc.wait()
-            finally:
-                with self._live_lock:
-                    self._live.discard(proc)
-        return returncode, time.monotonic() - start
+        self, index: int, run: Run, command: list[str], log_path: pathlib.Path, held: Any
+    ) -> ChildResult:
+        """Runs a child on the backend with its output in log_path."""
+        if self.stop.is_set():
+            return ChildResult(130, 0.0, started=False)
+        return self.backend.call(
+            run, command, log_path, held, lambda line: self.say(index, run, line)
+        )
 
 
 def _evaluation_seconds(run_dir: pathlib.Path) -> float:

@@ -1,0 +1,107 @@
+"""A run's child process (train or eval) with its output appended to the run's log.
+
+Shared by the two backends: the local runner calls run_logged on the sweep's machine,
+the Ray backend inside a task on the node Ray picked (experiments/sweep/node.py).
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import pathlib
+import shlex
+import subprocess
+import time
+from collections.abc import Callable, Mapping, Sequence
+
+# Driver variables a run on another node gets too: they decide what XLA compiles and
+# where its cache is, so runs on every node compute the same bits as the driver would.
+FORWARDED_PREFIXES = ("JAX_", "XLA_", "JAXNERF_")
+
+# A child's lines the sweep repeats as progress.
+PROGRESS_PREFIXES = ("step ", "[eval")
+
+
+def child_env(sweep_dir: pathlib.Path, base: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The environment of train/eval: unbuffered output, a shared compilation cache."""
+    env = dict(os.environ if base is None else base)
+    env["PYTHONUNBUFFERED"] = "1"  # Progress lines reach the log as they are printed.
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(sweep_dir / "jax_cache"))
+    return env
+
+
+def forwarded_env(env: Mapping[str, str]) -> dict[str, str]:
+    """The part of a child environment that travels with a run to another node."""
+    return {k: v for k, v in env.items() if k.startswith(FORWARDED_PREFIXES)}
+
+
+def log_header(command: Sequence[str], where: str = "") -> str:
+    """The line that opens each attempt in a log: '# <time> [on node X] $ <command>'."""
+    stamp = datetime.datetime.now().isoformat(timespec="seconds")
+    on = f" on {where}" if where else ""
+    return f"# {stamp}{on} $ {shlex.join(command)}\n"
+
+
+def header_where(line: str) -> str | None:
+    """Where a log_header line says its attempt ran ('' where it names no place); None
+    for any other line."""
+    if not (line.startswith("# ") and " $ " in line):
+        return None
+    head = line.split(" $ ", 1)[0]
+    return head.split(" on ", 1)[1] if " on " in head else ""
+
+
+def run_logged(
+    command: Sequence[str],
+    log_path: pathlib.Path,
+    *,
+    env: Mapping[str, str],
+    where: str = "",
+    cwd: str | None = None,
+    pass_fds: Sequence[int] = (),
+    new_session: bool = True,
+    preexec_fn: Callable[[], None] | None = None,
+    start: Callable[[Callable[[], subprocess.Popen]], subprocess.Popen | None] | None = None,
+    on_start: Callable[[subprocess.Popen], None] | None = None,
+    on_line: Callable[[str], None] | None = None,
+) -> tuple[int, float]:
+    """Runs command with its output appended to log_path; (exit code, seconds).
+
+    start, when given, is handed the function that starts the process and calls it
+    (under a lock of the caller's, say), or returns None to refuse the start because a
+    stop request came first: run_logged then returns (130, 0.0). on_start sees the
+    process once it runs, on_line every output line (the log gets them all).
+    """
+    began = time.monotonic()
+    with open(log_path, "a") as log:
+        log.write(log_header(command, where))
+        log.flush()
+
+        def popen() -> subprocess.Popen:
+            return subprocess.Popen(
+                list(command),
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+                env=dict(env),
+                cwd=cwd,
+                start_new_session=new_session,
+                pass_fds=tuple(pass_fds),
+                preexec_fn=preexec_fn,
+            )
+
+        proc = start(popen) if start else popen()
+        if proc is None:
+            return 130, 0.0
+        if on_start:
+            on_start(proc)
+        assert proc.stdout is not None
+        try:
+            for line in proc.stdout:
+                log.write(line)
+                log.flush()
+                if on_line and line.startswith(PROGRESS_PREFIXES):
+                    on_line(line.rstrip())
+        finally:
+            returncode = proc.wait()
+    return returncode, time.monotonic() - began
