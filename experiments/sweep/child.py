@@ -73,26 +73,28 @@ def run_logged(
     process once it runs, on_line every output line (the log gets them all).
     """
     began = time.monotonic()
+
+    def popen() -> subprocess.Popen:
+        return subprocess.Popen(
+            list(command),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=dict(env),
+            cwd=cwd,
+            start_new_session=new_session,
+            pass_fds=tuple(pass_fds),
+            preexec_fn=preexec_fn,
+        )
+
+    proc = start(popen) if start else popen()
+    if proc is None:
+        return 130, 0.0
+    # Opened once the child runs (its output waits in the pipe until read below), so
+    # that a refused start leaves no attempt in the log.
     with open(log_path, "a") as log:
         log.write(log_header(command, where))
         log.flush()
-
-        def popen() -> subprocess.Popen:
-            return subprocess.Popen(
-                list(command),
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
-                env=dict(env),
-                cwd=cwd,
-                start_new_session=new_session,
-                pass_fds=tuple(pass_fds),
-                preexec_fn=preexec_fn,
-            )
-
-        proc = start(popen) if start else popen()
-        if proc is None:
-            return 130, 0.0
         if on_start:
             on_start(proc)
         assert proc.stdout is not None

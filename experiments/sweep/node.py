@@ -124,9 +124,11 @@ def run_child(spec: dict[str, Any], board: Any) -> dict[str, Any]:
         watching = threading.Event()
 
         def start(popen):
-            if ray.get(board.requests.remote()):
-                return None
-            return popen()
+            try:
+                stopping = ray.get(board.requests.remote(), timeout=30) > 0
+            except Exception:  # No board to ask: the driver is gone or unreachable.
+                stopping = False
+            return None if stopping else popen()
 
         def watch(proc: subprocess.Popen) -> None:
             seen = 0

@@ -170,6 +170,8 @@ class RayBackend:
         except Exception as e:  # Ray's own errors name the problem; keep them one line.
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise ConfigError(f"--ray_address={address}: cannot connect to Ray: {first}") from None
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
         # Shipped by value, so that nodes need jaxnerf installed but not this checkout.
         ray.cloudpickle.register_pickle_by_value(__import__("experiments"))
         nodes = [n for n in ray.nodes() if n.get("Alive")]
@@ -177,7 +179,10 @@ class RayBackend:
         if self.options.gpus_per_run < 0:
             has_gpus = ray.cluster_resources().get("GPU", 0) > 0
             self.options.gpus_per_run = 1 if has_gpus else 0
-        self.board = ray.remote(num_cpus=0)(_StopBoard).remote()
+        # On the driver's own node: a board on a node that is lost would take every
+        # task's stop channel with it.
+        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
+        self.board = ray.remote(num_cpus=0)(_StopBoard).options(scheduling_strategy=here).remote()
         self.task = ray.remote(node_tasks.run_child).options(
             num_cpus=self.options.cpus_per_run,
             num_gpus=self.options.gpus_per_run,

@@ -1,0 +1,404 @@
+"""experiments.sweep --backend=ray on a real two-node Ray cluster that the tests start.
+
+The cluster: a head and a second node (`ray start --block`, each its own session, each
+with one CPU and one `sweep_slot`, so that two runs at a time land one on each node),
+inside a network namespace that holds only loopback, so that nothing they open is
+reachable from another machine (Ray binds every interface whatever
+--node-ip-address says). Every process a test starts is stopped by its session id.
+
+Bits are compared at one CPU a run: the Ray runs are pinned to one core each, and the
+local baseline sweep runs on one core.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import pathlib
+import re
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import pytest
+
+from experiments.sweep.plan import prepare
+from experiments.sweep.report import TIMING_COLUMNS
+from jaxnerf.scenes import builtin as scene
+
+pytestmark = pytest.mark.slow
+ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+RAY = str(pathlib.Path(sys.executable).parent / "ray")
+
+# A tiny network at a batch that makes a step some tens of milliseconds on one core, so
+# that a run trains for seconds after its first checkpoint: time to stop or kill it.
+BASE = """\
+--num_fine_samples=0
+--net_depth=2
+--net_width=16
+--skip_layer=0
+--net_width_viewdirs=8
+--num_coarse_samples=8
+--batch_size=2048
+--max_steps=120
+--checkpoint_every=20
+--print_every=20
+--chunk=256
+--lr_init=5e-3
+--lr_final=5e-4
+"""
+GRID = ["num_freqs_xyz=0,2"]
+SEEDS = "0,1"
+
+
+def _session_pids(sid: int) -> list[int]:
+    """Every live process of session sid (a `ray start` we made is its session leader)."""
+    pids = []
+    for entry in pathlib.Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat.rsplit(")", 1)[1].split()
+        if int(fields[3]) == sid and fields[0] != "Z":
+            pids.append(int(entry.name))
+    return pids
+
+
+def _kill_session(sid: int, sig: int = signal.SIGKILL) -> None:
+    for pid in _session_pids(sid):
+        try:
+            os.kill(pid, sig)
+        except ProcessLookupError:
+            pass
+
+
+def _stop_session(proc: subprocess.Popen) -> None:
+    """SIGTERM to a `ray start --block` (it stops its node), then SIGKILL to whatever of
+    its session is left."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            pass
+    deadline = time.monotonic() + 10
+    while _session_pids(proc.pid) and time.monotonic() < deadline:
+        _kill_session(proc.pid)
+        time.sleep(0.2)
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
+class Cluster:
+    """A head and nodes in one private network namespace; `ns` prefixes a command."""
+
+    def __init__(self, root: pathlib.Path):
+        self.root = root
+        # Short: Ray's unix sockets live under it, and their paths are limited to 107.
+        self.temp = pathlib.Path(tempfile.mkdtemp(prefix="jr", dir="/tmp"))
+        token = self.temp / "token"
+        token.write_text(secrets.token_hex(32))
+        token.chmod(0o600)
+        self.env = dict(
+            os.environ,
+            JAX_PLATFORMS="cpu",
+            RAY_AUTH_TOKEN_PATH=str(token),
+            # A lost node is declared dead within a few seconds, not half a minute.
+            RAY_health_check_period_ms="500",
+            RAY_health_check_timeout_ms="1000",
+            RAY_health_check_failure_threshold="3",
+            RAY_BACKEND_LOG_LEVEL="error",
+        )
+        self.nodes: dict[str, subprocess.Popen] = {}
+        holder_code = (
+            "import signal, sys; from experiments.sweep.ray_backend import "
+            "enter_private_network as enter; sys.exit(3) if not enter() else None; "
+            "print('ready', flush=True); signal.pause()"
+        )
+        self.holder = subprocess.Popen(
+            [sys.executable, "-c", holder_code], cwd=REPO_ROOT, stdout=subprocess.PIPE,
+            text=True, start_new_session=True,
+        )  # fmt: skip
+        ready = self.holder.stdout.readline()
+        if ready.strip() != "ready":
+            self.holder.wait()
+            self.close()
+            why = "cannot make a network namespace (needs root: CAP_SYS_ADMIN)"
+            if os.environ.get("CI"):
+                pytest.fail(f"The Ray cluster tests {why}.")
+            pytest.skip(why)
+        self.ns = ["nsenter", f"--net=/proc/{self.holder.pid}/ns/net", "--"]
+        self.address = self._start_head()
+
+    def _start(self, name: str, args: list[str], prefix: list[str] = ()) -> subprocess.Popen:
+        log = open(self.temp / f"{name}.log", "w")
+        command = [*self.ns, *prefix, RAY, "start", "--block", "--num-cpus=1",
+                   '--resources={"sweep_slot": 1}', f"--node-name={name}",
+                   "--disable-usage-stats", *args]  # fmt: skip
+        proc = subprocess.Popen(
+            command, stdout=log, stderr=subprocess.STDOUT, env=self.env, start_new_session=True
+        )
+        self.nodes[name] = proc
+        return proc
+
+    def _wait_log(self, name: str, pattern: str) -> re.Match:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            text = (self.temp / f"{name}.log").read_text()
+            found = re.search(pattern, text)
+            if found:
+                return found
+            assert self.nodes[name].poll() is None, text
+            time.sleep(0.2)
+        raise AssertionError(f"node {name} did not start: {text}")
+
+    def _start_head(self) -> str:
+        self._start(
+            "head", ["--head", "--port=0", "--include-dashboard=false", f"--temp-dir={self.temp}"]
+        )
+        return self._wait_log("head", r"--address='([^']+)'").group(1)
+
+    def add_node(self, name: str, prefix: list[str] = ()) -> None:
+        self._start(name, [f"--address={self.address}"], prefix)
+        self._wait_log(name, "Ray runtime started")
+
+    def lose(self, name: str) -> None:
+        """The node's machine gone: SIGKILL to every process of its session at once."""
+        proc = self.nodes.pop(name)
+        _kill_session(proc.pid)
+        proc.wait()
+
+    def close(self) -> None:
+        for proc in reversed(list(self.nodes.values())):
+            _stop_session(proc)
+        self.nodes.clear()
+        if self.holder.poll() is None:
+            os.killpg(self.holder.pid, signal.SIGKILL)
+            self.holder.wait()
+        shutil.rmtree(self.temp, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory) -> dict[str, pathlib.Path]:
+    root = tmp_path_factory.mktemp("ray_sweep")
+    data_dir = scene.write_builtin_scene(
+        root / "scene", image_size=16, num_train=2, num_val=1, num_test=1
+    )
+    base = root / "tiny.flags"
+    base.write_text(BASE)
+    return {"root": root, "base": base, "data_dir": data_dir, "cache": root / "jax_cache"}
+
+
+@pytest.fixture(scope="module")
+def cluster(inputs):
+    cluster = Cluster(inputs["root"])
+    try:
+        cluster.add_node("second")
+        yield cluster
+    finally:
+        cluster.close()
+
+
+def _args(inputs, sweep_dir: pathlib.Path) -> list[str]:
+    return [f"--base={inputs['base']}", *[f"--grid={g}" for g in GRID], f"--seeds={SEEDS}",
+            f"--data_dir={inputs['data_dir']}", f"--sweep_dir={sweep_dir}",
+            "--eval_max_images=1"]  # fmt: skip
+
+
+def _env(inputs, cluster: Cluster | None = None) -> dict[str, str]:
+    env = dict(cluster.env if cluster else os.environ, JAX_PLATFORMS="cpu")
+    env.update(
+        JAX_COMPILATION_CACHE_DIR=str(inputs["cache"]),
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    )
+    return env
+
+
+def _ray_sweep(inputs, cluster: Cluster, sweep_dir: pathlib.Path, *extra: str) -> subprocess.Popen:
+    command = [*cluster.ns, sys.executable, "-m", "experiments.sweep", *_args(inputs, sweep_dir),
+               "--backend=ray", f"--ray_address={cluster.address}", "--ray_cpus_per_run=1",
+               "--ray_resources=sweep_slot=1", "--ray_max_retries=3", *extra]  # fmt: skip
+    return subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO_ROOT,
+        env=_env(inputs, cluster), start_new_session=True,
+    )  # fmt: skip
+
+
+def _training(run_dir: pathlib.Path) -> bool:
+    """Whether a run has saved a checkpoint and not yet its last step's."""
+    saved = [p.name for p in run_dir.glob("checkpoints/*") if p.name.isdigit()]
+    return bool(saved) and "120" not in saved
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 240) -> str:
+    try:
+        output, _ = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return output
+
+
+def _metrics_only(sweep_dir: pathlib.Path) -> dict[str, list[dict[str, str]]]:
+    """The result tables without their timing columns, which differ between equal runs."""
+    tables = {}
+    for name in ("results.csv", "results_summary.csv"):
+        with open(sweep_dir / name, newline="") as f:
+            rows = list(csv.DictReader(f))
+        tables[name] = [
+            {k: v for k, v in r.items() if not k.startswith(TIMING_COLUMNS)} for r in rows
+        ]
+    return tables
+
+
+def _runs(inputs, sweep_dir: pathlib.Path):
+    return prepare(
+        sweep_dir, base=str(inputs["base"]), grid=GRID, seeds=SEEDS,
+        data_dir=str(inputs["data_dir"]), eval_max_images=1,
+    ).runs  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def local_sweep(inputs) -> pathlib.Path:
+    """The local backend's sweep of the same runs, on one core (one CPU a run)."""
+    sweep_dir = inputs["root"] / "local"
+    core = min(os.sched_getaffinity(0))
+    result = subprocess.run(
+        [sys.executable, "-m", "experiments.sweep", *_args(inputs, sweep_dir), "--parallel=2"],
+        capture_output=True, text=True, cwd=REPO_ROOT, env=_env(inputs), timeout=300,
+        preexec_fn=lambda: os.sched_setaffinity(0, {core}),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    return sweep_dir
+
+
+def test_a_ray_sweep_over_two_nodes_equals_the_local_one(inputs, cluster, local_sweep):
+    sweep_dir = inputs["root"] / "ray"
+    proc = _ray_sweep(inputs, cluster, sweep_dir)
+    output = _finish(proc)
+    assert proc.returncode == 0, output
+    assert "Ray: 2 node(s)" in output and output.count(": done: test PSNR") == 4, output
+    assert _metrics_only(sweep_dir) == _metrics_only(local_sweep)
+    nodes = set()
+    for run in _runs(inputs, sweep_dir):
+        status = json.loads((run.run_dir / "sweep_run.json").read_text())
+        nodes.add(status["node"]["name"])
+        # The run's own record of its machine: one core, as it was given.
+        assert status["machine"]["cpu_cores"] == 1 and status["machine"]["cpu_model"]
+        assert re.search(r"running on node (head|second) \(", output)
+    assert nodes == {"head", "second"}, output
+    # The driver's lease is gone, and the probes' files with it.
+    assert not (sweep_dir / "sweep.lock").exists()
+    assert not list((sweep_dir / ".probe").iterdir())
+    # Re-running the same command trains nothing.
+    again = _ray_sweep(inputs, cluster, sweep_dir)
+    output = _finish(again)
+    assert again.returncode == 0 and output.count("skipped, finished") == 4, output
+
+
+def test_stopping_the_driver_checkpoints_the_running_trainers(inputs, cluster):
+    sweep_dir = inputs["root"] / "ray_stopped"
+    proc = _ray_sweep(inputs, cluster, sweep_dir)
+    deadline = time.monotonic() + 180
+    try:
+        # A run trains past its first checkpoint.
+        while not any(_training(run_dir) for run_dir in sweep_dir.glob("*__*")):
+            assert proc.poll() is None, proc.stdout.read()
+            assert time.monotonic() < deadline, "the runs never checkpointed"
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGTERM)
+        output = _finish(proc, timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, output
+    assert "re-run the same command to resume" in output, output
+    stopped = 0
+    for run in _runs(inputs, sweep_dir):
+        log = run.run_dir / "train.log"
+        if not log.exists():
+            continue  # Never started: the stop came first.
+        saved = [int(p.name) for p in (run.run_dir / "checkpoints").iterdir() if p.name.isdigit()]
+        status = json.loads((run.run_dir / "sweep_run.json").read_text())
+        if not status["trained"]:
+            stopped += 1
+            # The trainer's SIGTERM handler saved the step it had reached (or had it
+            # saved already) before it exited.
+            said = re.search(
+                r"SIGTERM: (saved a checkpoint|nothing new to save); the newest checkpoint "
+                r"is step (\d+)",
+                log.read_text(),
+            )
+            assert said and int(said.group(2)) == max(saved) >= 1, log.read_text()
+    assert stopped >= 1, output
+    assert output.count("stopped; re-run the sweep to resume it") == stopped, output
+    assert not (sweep_dir / "sweep.lock").exists()
+
+
+def test_a_lost_node_loses_nothing(inputs, cluster, local_sweep):
+    """SIGKILL to every process of the second node while it trains a run: Ray starts the
+    task again on the head, the trainer resumes from the run's checkpoint, and the
+    results are the uninterrupted sweep's, bit for bit."""
+    sweep_dir = inputs["root"] / "ray_lost"
+    proc = _ray_sweep(inputs, cluster, sweep_dir)
+    deadline = time.monotonic() + 180
+    victim = None
+    try:
+        while victim is None:
+            assert proc.poll() is None, proc.stdout.read()
+            assert time.monotonic() < deadline, "no run trained on the second node"
+            for log in sweep_dir.glob("*/train.log"):
+                run_dir = log.parent
+                if "on node second" in log.read_text() and _training(run_dir):
+                    victim = run_dir
+            time.sleep(0.02)
+        assert _training(victim), "the run finished before the kill"
+        cluster.lose("second")
+        output = _finish(proc, timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 0, output
+    assert _metrics_only(sweep_dir) == _metrics_only(local_sweep), output
+    log = (victim / "train.log").read_text()
+    attempts = [line for line in log.splitlines() if line.startswith("# ") and " $ " in line]
+    assert len(attempts) == 2 and "on node second" in attempts[0], log
+    assert "on node head" in attempts[1], log
+    # The second attempt resumed from a checkpoint: no run trained twice from step 0.
+    assert "Resumed from" in log.split(attempts[1])[1], log
+    assert "restarted on node head" in output and "its node was lost" in output, output
+    status = json.loads((victim / "sweep_run.json").read_text())
+    assert status["node"]["name"] == "head"
+
+
+def test_a_node_that_sees_another_sweep_folder_stops_the_sweep(inputs, cluster):
+    """A node whose mount namespace hides the sweep's storage behind an empty tmpfs (as a
+    node without the shared filesystem would): one error naming it, nothing trained."""
+    shared = inputs["root"] / "shared"
+    shared.mkdir()
+    sweep_dir = shared / "sweep"
+    hide = ["unshare", "--mount", "--propagation", "private", "--", "sh", "-c",
+            f'mount -t tmpfs tmpfs "{shared}" && exec "$0" "$@"']  # fmt: skip
+    cluster.add_node("elsewhere", prefix=hide)
+    try:
+        proc = _ray_sweep(inputs, cluster, sweep_dir)
+        output = _finish(proc)
+    finally:
+        cluster.lose("elsewhere")
+    assert proc.returncode == 2, output  # jaxnerf's exit code for a refused input.
+    errors = [line for line in output.splitlines() if "shared filesystem" in line]
+    assert len(errors) == 1 and "node elsewhere (" in errors[0], output
+    assert "Nothing was trained" in errors[0] and "Traceback" not in output, output
+    assert not list(sweep_dir.glob("*/train.log")) and not list(sweep_dir.glob("*/checkpoints"))
