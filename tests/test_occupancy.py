@@ -615,9 +615,9 @@ def test_culling_drops_only_steps_behind_opaque_matter():
 
 
 def test_a_sweep_can_sweep_the_sampler():
-    from experiments import sweep
+    from experiments.sweep.axes import parse_grid
 
-    (axis,) = sweep.parse_grid(["sampler=hierarchical,occupancy"])
+    (axis,) = parse_grid(["sampler=hierarchical,occupancy"])
     assert [p.overrides for p in axis.points] == [
         (("sampler", "hierarchical"),),
         (("sampler", "occupancy"),),

@@ -13,9 +13,10 @@ import sys
 
 import pytest
 
-from experiments import paper_ablation, paper_runs, sweep
+from experiments import paper_ablation, paper_runs
 from experiments import paper_figures as figures
 from experiments import paper_table as pt
+from experiments.sweep.plan import prepare
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 
@@ -55,7 +56,7 @@ def _preset_rows(name: str, tmp_path: pathlib.Path) -> dict[str, str | None]:
     lego.mkdir(parents=True)
     for split in ("train", "test"):
         (lego / f"transforms_{split}.json").write_text("{}")
-    plan = sweep.prepare(
+    plan = prepare(
         tmp_path / name / "s",
         base=str(REPO_ROOT / values["base"][0]),
         variants=values["variant"],

@@ -19,7 +19,14 @@ import time
 
 import pytest
 
-from experiments import sweep
+from experiments.sweep.axes import parse_grid, parse_seeds, parse_sets, parse_variants
+from experiments.sweep.base import read_base
+from experiments.sweep.plan import NOT_HASHED, Plan, Run, prepare
+from experiments.sweep.ray_backend import import_ray, parse_resources
+from experiments.sweep.report import TIMING_COLUMNS, write_results
+from experiments.sweep.results import collect_results
+from experiments.sweep.runner import LocalBackend, Sweeper
+from experiments.sweep.state import STATUS_FILE, is_finished
 from jaxnerf import config as config_lib
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
@@ -94,7 +101,7 @@ def _sweep_cli(*args: str, cache_dir: pathlib.Path | None = None) -> subprocess.
 
 
 def test_grid_values_are_parsed_by_field_type():
-    axes = sweep.parse_grid(
+    axes = parse_grid(
         ["num_freqs_xyz=0,4,10", "use_viewdirs=true,0", "lr_init=1e-3,5e-4", "dataset=blender"]
     )
     assert [axis.name for axis in axes] == ["num_freqs_xyz", "use_viewdirs", "lr_init", "dataset"]
@@ -125,7 +132,7 @@ def test_grid_values_are_parsed_by_field_type():
 )
 def test_bad_grid_flags_raise_errors_naming_the_flag(spec, fragments):
     with pytest.raises(ConfigError) as info:
-        sweep.parse_grid([spec])
+        parse_grid([spec])
     assert str(info.value).startswith(f"--grid={spec}: ")
     for fragment in fragments:
         assert fragment in str(info.value)
@@ -133,28 +140,28 @@ def test_bad_grid_flags_raise_errors_naming_the_flag(spec, fragments):
 
 def test_a_field_is_swept_by_one_grid_flag():
     with pytest.raises(ConfigError, match="swept by an earlier --grid"):
-        sweep.parse_grid(["num_freqs_xyz=0", "num_freqs_xyz=4"])
+        parse_grid(["num_freqs_xyz=0", "num_freqs_xyz=4"])
 
 
 def test_sets_and_seeds_parse_and_name_the_flag_on_errors():
-    assert sweep.parse_sets(["max_steps=300", "white_background=0"]) == {
+    assert parse_sets(["max_steps=300", "white_background=0"]) == {
         "max_steps": 300,
         "white_background": False,
     }
-    assert sweep.parse_seeds("0,1, 2") == [0, 1, 2]
-    assert sweep.parse_seeds("") is None
+    assert parse_seeds("0,1, 2") == [0, 1, 2]
+    assert parse_seeds("") is None
     for spec in ["max_steps", "max_steps=3.5", "seed=1", "nosuch=1"]:
         with pytest.raises(ConfigError, match=re.escape(f"--set={spec}: ")):
-            sweep.parse_sets([spec])
+            parse_sets([spec])
     with pytest.raises(ConfigError, match="earlier --set"):
-        sweep.parse_sets(["max_steps=1", "max_steps=2"])
+        parse_sets(["max_steps=1", "max_steps=2"])
     for text in ["0,a", "1,1", "-1"]:
         with pytest.raises(ConfigError, match=re.escape(f"--seeds={text}: ")):
-            sweep.parse_seeds(text)
+            parse_seeds(text)
 
 
 def test_variants_are_one_axis_of_named_overrides():
-    axis = sweep.parse_variants(
+    axis = parse_variants(
         ["complete:", "no_h:num_fine_samples=0,num_coarse_samples=128", "use_viewdirs=false"], []
     )
     assert axis.name == "variant" and not axis.numeric
@@ -166,7 +173,7 @@ def test_variants_are_one_axis_of_named_overrides():
     ]
     assert axis.points[0].overrides == ()
     assert axis.points[1].overrides == (("num_fine_samples", 0), ("num_coarse_samples", 128))
-    grid = sweep.parse_grid(["num_fine_samples=0,64"])
+    grid = parse_grid(["num_fine_samples=0,64"])
     bad = [
         (["num_fine_samples=0"], grid, "also swept by --grid"),
         (["a:", "a:max_steps=1"], [], "used twice"),
@@ -177,7 +184,7 @@ def test_variants_are_one_axis_of_named_overrides():
     ]
     for specs, axes, fragment in bad:
         with pytest.raises(ConfigError, match=re.escape(fragment)):
-            sweep.parse_variants(specs, axes)
+            parse_variants(specs, axes)
 
 
 # ---------------------------------------------------------------------------------------
@@ -186,26 +193,26 @@ def test_variants_are_one_axis_of_named_overrides():
 
 def test_every_config_is_validated_before_anything_is_written(tmp_path, fake_scene):
     with pytest.raises(ConfigError) as info:
-        sweep.prepare(tmp_path / "s", grid=["num_coarse_samples=32,2"], data_dir=str(fake_scene))
+        prepare(tmp_path / "s", grid=["num_coarse_samples=32,2"], data_dir=str(fake_scene))
     message = str(info.value)
     assert message.startswith("Run num_coarse_samples=2,seed=0: ")
     assert "--num_fine_samples > 0 needs --num_coarse_samples >= 3" in message
     assert not (tmp_path / "s").exists()
     with pytest.raises(ConfigError, match="--set=num_freqs_xyz=...: num_freqs_xyz is also swept"):
-        sweep.prepare(
+        prepare(
             tmp_path / "s",
             grid=["num_freqs_xyz=0,4"],
             sets=["num_freqs_xyz=10"],
             data_dir=str(fake_scene),
         )
     with pytest.raises(ConfigError, match="--base=nowhere.flags: no such flagfile"):
-        sweep.prepare(tmp_path / "s", base="nowhere.flags", data_dir=str(fake_scene))
+        prepare(tmp_path / "s", base="nowhere.flags", data_dir=str(fake_scene))
     with pytest.raises(ConfigError, match="no transforms_train.json there, which a 'blender'"):
-        sweep.prepare(tmp_path / "s", data_dir=str(tmp_path))
+        prepare(tmp_path / "s", data_dir=str(tmp_path))
     with pytest.raises(ConfigError, match="nowhere: no such folder"):
-        sweep.prepare(tmp_path / "s", data_dir=str(tmp_path / "nowhere"))
+        prepare(tmp_path / "s", data_dir=str(tmp_path / "nowhere"))
     with pytest.raises(ConfigError, match="--sweep_dir is required"):
-        sweep.prepare("", data_dir=str(fake_scene))
+        prepare("", data_dir=str(fake_scene))
 
 
 @pytest.mark.slow
@@ -214,7 +221,7 @@ def test_run_names_are_readable_stable_and_distinct(tmp_path):
     grid = ["num_freqs_xyz=0,4", "use_viewdirs=true,false"]
 
     def plan(sets=("max_steps=300",), data_dir=lego, sweep_dir=tmp_path / "s"):
-        return sweep.prepare(sweep_dir, grid=grid, sets=sets, seeds="0,1", data_dir=str(data_dir))
+        return prepare(sweep_dir, grid=grid, sets=sets, seeds="0,1", data_dir=str(data_dir))
 
     runs = plan().runs
     names = [run.name for run in runs]
@@ -236,8 +243,8 @@ def test_run_names_are_readable_stable_and_distinct(tmp_path):
         assert not {r.name for r in other.runs} & set(names)
     # The hash does not depend on Python's per-process hash seed.
     code = (
-        "import json, sys; from experiments import sweep; "
-        "p = sweep.prepare(sys.argv[1], grid=json.loads(sys.argv[2]), sets=['max_steps=300'], "
+        "import json, sys; from experiments.sweep.plan import prepare; "
+        "p = prepare(sys.argv[1], grid=json.loads(sys.argv[2]), sets=['max_steps=300'], "
         "seeds='0,1', data_dir=sys.argv[3]); print(json.dumps([r.name for r in p.runs]))"
     )
     result = subprocess.run(
@@ -252,23 +259,23 @@ def test_run_names_are_readable_stable_and_distinct(tmp_path):
 
 
 def test_a_run_trained_with_other_values_is_reported_not_reused(tmp_path, fake_scene, capsys):
-    plan = sweep.prepare(tmp_path / "s", data_dir=str(fake_scene), eval_max_images=1)
+    plan = prepare(tmp_path / "s", data_dir=str(fake_scene), eval_max_images=1)
     (run,) = plan.runs
     _fake_metrics(run, psnr=30.0, eval_max_images=1)
     # As if trained when density_noise defaulted to 0.5: the same name, another config.
     dataclasses.replace(run.config, density_noise=0.5).save(run.run_dir / "config.json")
-    assert sweep.Sweeper(plan).run_one(1, run) == "failed"
+    assert Sweeper(plan).run_one(1, run) == "failed"
     assert (
         "trained with other values: density_noise (saved 0.5, now 0.0)" in capsys.readouterr().out
     )
-    assert not sweep.collect_results(plan)[0].finished
+    assert not collect_results(plan)[0].finished
     run.config.save(run.run_dir / "config.json")
-    assert sweep.Sweeper(plan).run_one(1, run) == "skipped"
-    assert sweep.collect_results(plan)[0].psnr == 30.0
+    assert Sweeper(plan).run_one(1, run) == "skipped"
+    assert collect_results(plan)[0].psnr == 30.0
 
 
 def test_unhashed_fields_are_ones_train_lets_change_on_resume():
-    assert sweep.NOT_HASHED <= config_lib.SAFE_TO_CHANGE_ON_RESUME
+    assert NOT_HASHED <= config_lib.SAFE_TO_CHANGE_ON_RESUME
 
 
 def test_without_base_or_data_dir_the_demo_preset_applies(tmp_path, monkeypatch):
@@ -276,7 +283,7 @@ def test_without_base_or_data_dir_the_demo_preset_applies(tmp_path, monkeypatch)
     monkeypatch.setattr(
         scene, "builtin_scene_dir", lambda: _fake_scene(tmp_path / "builtin_v1_seed0_size64")
     )
-    (run,) = sweep.prepare(tmp_path / "s").runs
+    (run,) = prepare(tmp_path / "s").runs
     for name, value in config_lib.DEMO_PRESET.items():
         if name != "eval_at_end":
             assert getattr(run.config, name) == value, name
@@ -305,11 +312,11 @@ def test_presets_are_valid_sweeps(preset, tmp_path, monkeypatch):
     known = {"sweep_dir", "base", "data_dir", "scenes", "grid", "variant", "set", "seeds"}
     assert set(values) <= known | {"eval_max_images", "parallel"}
     base = values.get("base", [""])[0]
-    dataset = sweep.read_base(base).get("dataset", "blender")
+    dataset = read_base(base).get("dataset", "blender")
     # Stand-ins of the preset's scenes, under the same folder names.
     scene_names = [pathlib.Path(p).name for p in values.get("scenes", [""])[0].split(",") if p]
     scenes = [_fake_scene(tmp_path / "data" / name, dataset) for name in scene_names]
-    plan = sweep.prepare(
+    plan = prepare(
         tmp_path / "s",
         base=base,
         grid=values.get("grid", []),
@@ -361,7 +368,7 @@ def test_scenes_are_the_first_axis_and_folders_without_a_scene_are_skipped(tmp_p
     (parent / "notes").mkdir()
     (parent / ".cache").mkdir()
     missing = tmp_path / "nowhere"
-    plan = sweep.prepare(
+    plan = prepare(
         tmp_path / "s",
         grid=["num_freqs_xyz=0,4"],
         scenes=f"{missing},{ship}",
@@ -381,7 +388,7 @@ def test_scenes_are_the_first_axis_and_folders_without_a_scene_are_skipped(tmp_p
     ]
     assert [pathlib.Path(r.config.data_dir) for r in plan.runs] == [ship, ship, lego, lego]
     # A scene's runs are the runs a --data_dir sweep of that scene makes: the same hashes.
-    alone = sweep.prepare(
+    alone = prepare(
         tmp_path / "s", grid=["num_freqs_xyz=0,4"], data_dir=str(lego), sets=["max_steps=300"]
     )
     assert [r.config_hash for r in alone.runs] == [r.config_hash for r in plan.runs[2:]]
@@ -389,7 +396,7 @@ def test_scenes_are_the_first_axis_and_folders_without_a_scene_are_skipped(tmp_p
     assert untracked == [dataclasses.replace(r.config, train_dir="") for r in plan.runs[2:]]
     assert plan.description["scenes"] == ["ship", "lego"]
     # The scene folders are checked for the runs' dataset format.
-    llff = sweep.prepare(
+    llff = prepare(
         tmp_path / "t",
         sets=["dataset=llff", "near=0", "far=1"],
         scenes=f"{_fake_scene(tmp_path / 'fern', 'llff')},{lego}",
@@ -417,7 +424,7 @@ def test_bad_scene_flags_raise_one_error(tmp_path, kwargs, fragment):
     }
     kwargs = {k: v.format(**paths) for k, v in kwargs.items()}
     with pytest.raises(ConfigError, match=re.escape(fragment)):
-        sweep.prepare(tmp_path / "s", **kwargs)
+        prepare(tmp_path / "s", **kwargs)
 
 
 @pytest.mark.slow
@@ -426,7 +433,7 @@ def test_results_have_per_scene_rows_and_the_mean_over_scenes(tmp_path):
     for name in ("chair", "lego", "ship"):
         _fake_scene(parent / name)
     (parent / "junk").mkdir()
-    plan = sweep.prepare(
+    plan = prepare(
         tmp_path / "s",
         scenes_dir=str(parent),
         variants=["a:", "b:use_viewdirs=false"],
@@ -440,7 +447,7 @@ def test_results_have_per_scene_rows_and_the_mean_over_scenes(tmp_path):
             continue  # Not finished.
         psnr[run.name] = 20.0 + i
         _fake_metrics(run, psnr=psnr[run.name], eval_max_images=1)
-    written, _ = sweep.write_results(plan, "python -m experiments.sweep ...")
+    written, _ = write_results(plan, "python -m experiments.sweep ...")
     assert "results_scene_mean.csv" in {p.name for p in written}
     runs = _read_csv(plan.sweep_dir / "results.csv")
     assert [(r["scene"], r["variant"], r["seed"]) for r in runs[:3]] == [
@@ -481,9 +488,7 @@ def test_results_have_per_scene_rows_and_the_mean_over_scenes(tmp_path):
 # Results from run folders (no training: metrics written by hand).
 
 
-def _fake_metrics(
-    run: sweep.Run, psnr: float, eval_max_images: int, lpips: float | None = None
-) -> None:
+def _fake_metrics(run: Run, psnr: float, eval_max_images: int, lpips: float | None = None) -> None:
     """The files a finished run leaves: its test metrics and the sweep's record."""
     run.metrics_path.parent.mkdir(parents=True, exist_ok=True)
     metrics = {"step": run.config.max_steps, "psnr": psnr, "ssim": 0.5}
@@ -491,7 +496,7 @@ def _fake_metrics(
         metrics["lpips"] = lpips
     run.metrics_path.write_text(json.dumps(metrics))
     status = {"trained": True, "train_seconds": 1.0, "eval_max_images": eval_max_images}
-    (run.run_dir / sweep.STATUS_FILE).write_text(json.dumps(status))
+    (run.run_dir / STATUS_FILE).write_text(json.dumps(status))
 
 
 def _read_csv(path: pathlib.Path) -> list[dict[str, str]]:
@@ -500,7 +505,7 @@ def _read_csv(path: pathlib.Path) -> list[dict[str, str]]:
 
 
 def test_results_average_over_seeds_and_plot_each_axis(tmp_path, fake_scene):
-    plan = sweep.prepare(
+    plan = prepare(
         tmp_path / "s",
         variants=["a:", "b:use_viewdirs=false"],
         grid=["num_freqs_xyz=0,4"],
@@ -517,7 +522,7 @@ def test_results_average_over_seeds_and_plot_each_axis(tmp_path, fake_scene):
         _fake_metrics(run, psnr=20.0 + i, eval_max_images=2)
     # Evaluated on another number of test images than asked for: not finished.
     _fake_metrics(plan.runs[-1], psnr=99.0, eval_max_images=1)
-    written, note = sweep.write_results(plan, "python -m experiments.sweep ...")
+    written, note = write_results(plan, "python -m experiments.sweep ...")
     assert note is None
     assert {p.name for p in written if p.suffix == ".png"} == {
         "psnr_vs_variant.png",
@@ -540,7 +545,7 @@ def test_results_average_over_seeds_and_plot_each_axis(tmp_path, fake_scene):
     assert "| a | 0 | 2/2 | 20.50 ± 0.71 |" in report
     assert "![psnr_vs_variant.png](psnr_vs_variant.png)" in report
     # A sweep asking for another number of test images evaluates again.
-    again = sweep.prepare(
+    again = prepare(
         tmp_path / "s",
         variants=["a:", "b:use_viewdirs=false"],
         grid=["num_freqs_xyz=0,4"],
@@ -548,11 +553,11 @@ def test_results_average_over_seeds_and_plot_each_axis(tmp_path, fake_scene):
         data_dir=str(fake_scene),
         eval_max_images=3,
     )
-    assert not any(sweep.is_finished(run, again.eval_max_images) for run in again.runs)
+    assert not any(is_finished(run, again.eval_max_images) for run in again.runs)
 
 
 def test_report_compares_each_setting_to_the_first_with_its_seed_noise(tmp_path, fake_scene):
-    plan = sweep.prepare(
+    plan = prepare(
         tmp_path / "s",
         variants=["complete:", "no_vd:use_viewdirs=false", "wide:net_width=300"],
         seeds="0,1,2",
@@ -564,7 +569,7 @@ def test_report_compares_each_setting_to_the_first_with_its_seed_noise(tmp_path,
         values = psnr[run.setting[0]]
         if run.seed < len(values):
             _fake_metrics(run, values[run.seed], 2, lpips=0.1 + 0.01 * run.seed)
-    sweep.write_results(plan, "python -m experiments.sweep ...")
+    write_results(plan, "python -m experiments.sweep ...")
     summary = {s["variant"]: s for s in _read_csv(plan.sweep_dir / "results_summary.csv")}
     assert float(summary["no_vd"]["lpips_mean"]) == pytest.approx(0.11)
     assert float(summary["no_vd"]["lpips_std"]) == pytest.approx(0.01)
@@ -596,9 +601,9 @@ def tiny_inputs(tmp_path_factory) -> tuple[pathlib.Path, pathlib.Path]:
     return base, data_dir
 
 
-def _plan(sweep_dir: pathlib.Path, tiny_inputs) -> sweep.Plan:
+def _plan(sweep_dir: pathlib.Path, tiny_inputs) -> Plan:
     base, data_dir = tiny_inputs
-    return sweep.prepare(
+    return prepare(
         sweep_dir,
         base=str(base),
         grid=TINY_GRID,
@@ -637,7 +642,7 @@ def _metrics_only(sweep_dir: pathlib.Path) -> list[list[dict[str, str]]]:
     for name in ("results.csv", "results_summary.csv"):
         rows = _read_csv(sweep_dir / name)
         tables.append(
-            [{k: v for k, v in r.items() if not k.startswith(sweep.TIMING_COLUMNS)} for r in rows]
+            [{k: v for k, v in r.items() if not k.startswith(TIMING_COLUMNS)} for r in rows]
         )
     return tables
 
@@ -668,7 +673,7 @@ def test_tiny_sweep_trains_evaluates_and_reports(finished_sweep, tiny_inputs):
         commands = [line for line in log.splitlines() if line.startswith("# ") and " $ " in line]
         assert len(commands) == 1 and "[eval test] step 10: mean PSNR" in log, log
         assert not (run.run_dir / "eval.log").exists()
-        status = json.loads((run.run_dir / sweep.STATUS_FILE).read_text())
+        status = json.loads((run.run_dir / STATUS_FILE).read_text())
         assert status["train_seconds"] > 0 and status["eval_seconds"] > 0
         # The evaluation's time is the one the evaluation measured itself.
         evaluated = json.loads((run.run_dir / "eval_test_10" / "metrics.json").read_text())
@@ -702,7 +707,7 @@ def test_a_killed_sweep_resumes_to_the_same_results(finished_sweep, tiny_inputs,
     # saved, and the sweep had not yet recorded the run as trained.
     shutil.rmtree(training.metrics_path.parent)
     shutil.rmtree(training.run_dir / "checkpoints" / "10")
-    (training.run_dir / sweep.STATUS_FILE).unlink()
+    (training.run_dir / STATUS_FILE).unlink()
 
     stdout = _run_tiny_sweep(sweep_dir, tiny_inputs).stdout
     assert f"{evaluating.description}: evaluating" in stdout
@@ -720,7 +725,7 @@ def test_without_matplotlib_the_tables_are_still_written(
     sweep_dir = tmp_path / "tiny"
     shutil.copytree(original, sweep_dir, ignore=shutil.ignore_patterns("*.png", "checkpoints"))
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # Makes `import matplotlib` fail.
-    written, note = sweep.write_results(_plan(sweep_dir, tiny_inputs), "command")
+    written, note = write_results(_plan(sweep_dir, tiny_inputs), "command")
     assert "matplotlib is not installed" in note
     assert sorted(p.name for p in written) == ["results.csv", "results.md", "results_summary.csv"]
     assert not list(sweep_dir.glob("*.png"))
@@ -768,7 +773,7 @@ def test_a_sweep_stopped_by_sigterm_leaves_its_runs_resumable(tiny_inputs, tmp_p
     trained = []
     for run, done in zip(_plan(sweep_dir, tiny_inputs).runs, finished, strict=True):
         saved = [int(p.name) for p in (run.run_dir / "checkpoints").iterdir() if p.name.isdigit()]
-        trained.append(json.loads((run.run_dir / sweep.STATUS_FILE).read_text())["trained"])
+        trained.append(json.loads((run.run_dir / STATUS_FILE).read_text())["trained"])
         # A trainer stopped by the signal saved the step it was at. One that trained its
         # 10 steps and evaluated them before the signal reached it is done (trained and
         # finished); one stopped while evaluating is not recorded as trained.
@@ -780,7 +785,7 @@ def test_a_sweep_stopped_by_sigterm_leaves_its_runs_resumable(tiny_inputs, tmp_p
 def test_the_encoding_is_an_axis_of_any_base(tmp_path, fake_scene):
     # --grid=encoding=positional,hash on a preset: two runs that differ in the encoding
     # alone (so in their names and config hashes), each a valid config.
-    plan = sweep.prepare(
+    plan = prepare(
         tmp_path / "s",
         base=str(REPO_ROOT / "experiments" / "blender_cpu_occupancy.flags"),
         grid=["encoding=positional,hash"],
@@ -794,4 +799,47 @@ def test_the_encoding_is_an_axis_of_any_base(tmp_path, fake_scene):
     first, second = (dataclasses.asdict(run.config) for run in plan.runs)
     assert {k for k in first if first[k] != second[k]} == {"encoding", "train_dir"}
     with pytest.raises(ConfigError, match="--encoding must be one of positional, hash"):
-        sweep.prepare(tmp_path / "t", grid=["encoding=positional,grid"], data_dir=str(fake_scene))
+        prepare(tmp_path / "t", grid=["encoding=positional,grid"], data_dir=str(fake_scene))
+
+
+# ---------------------------------------------------------------------------------------
+# The runner's backends.
+
+
+def test_a_stop_request_just_before_a_child_starts_starts_nothing(tmp_path, fake_scene):
+    """The window between the sweep's own stop check and the child's start: the local
+    backend refuses the start under its lock, and the run is 'not started'."""
+    plan = prepare(tmp_path / "s", data_dir=str(fake_scene), eval_max_images=1)
+    run = plan.runs[0]
+    sweeper = Sweeper(plan)
+    assert isinstance(sweeper.backend, LocalBackend)
+    started = []
+    real_call = sweeper.backend.call
+
+    def call_after_a_stop(*args, **kwargs):
+        sweeper._interrupt(signal.SIGTERM, None)  # Arrives after Sweeper._call's check.
+        result = real_call(*args, **kwargs)
+        started.append(result.started)
+        return result
+
+    sweeper.backend.call = call_after_a_stop
+    assert sweeper.run_one(1, run) == "not started"
+    assert started == [False]
+    assert not (run.run_dir / "train.log").exists()
+    assert not (run.run_dir / STATUS_FILE).exists()
+
+
+def test_the_ray_backend_without_ray_says_how_to_install_it(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # Makes `import ray` fail.
+    with pytest.raises(ConfigError) as caught:
+        import_ray()
+    message = str(caught.value)
+    assert "pip install -e '.[ray]'" in message and "\n" not in message
+
+
+def test_ray_resources_parse_and_name_the_flag_on_errors():
+    assert parse_resources("") == {}
+    assert parse_resources("gpu_a100=1, lego_data=0.5") == {"gpu_a100": 1.0, "lego_data": 0.5}
+    for bad in ("gpu_a100", "x=0", "=1", "x=two"):
+        with pytest.raises(ConfigError, match="--ray_resources"):
+            parse_resources(bad)

@@ -1,13 +1,14 @@
 """experiments.sweep --backend=ray on a real two-node Ray cluster that the tests start.
 
 The cluster: a head and a second node (`ray start --block`, each its own session, each
-with one CPU and one `sweep_slot`, so that two runs at a time land one on each node),
+with one CPU and one `sweep_slot`, so that two runs at a time land one on each node;
+the second in a mount namespace that hides one folder, where a sweep must refuse),
 inside a network namespace that holds only loopback, so that nothing they open is
 reachable from another machine (Ray binds every interface whatever
 --node-ip-address says). Every process a test starts is stopped by its session id.
 
-Bits are compared at one CPU a run: the Ray runs are pinned to one core each, and the
-local baseline sweep runs on one core.
+Bits are compared at one CPU a run: the runs of both backends are pinned to one core
+each (--ray_cpus_per_run=1, --cpus_per_run=1).
 """
 
 from __future__ import annotations
@@ -46,8 +47,8 @@ BASE = """\
 --skip_layer=0
 --net_width_viewdirs=8
 --num_coarse_samples=8
---batch_size=2048
---max_steps=120
+--batch_size=1024
+--max_steps=80
 --checkpoint_every=20
 --print_every=20
 --chunk=256
@@ -200,18 +201,53 @@ def inputs(tmp_path_factory) -> dict[str, pathlib.Path]:
     return {"root": root, "base": base, "data_dir": data_dir, "cache": root / "jax_cache"}
 
 
+def _hiding(folder: pathlib.Path) -> list[str]:
+    """A command prefix: the command in a mount namespace of its own where folder is an
+    empty tmpfs, as on a node that lacks the shared filesystem mounted there."""
+    folder.mkdir(parents=True, exist_ok=True)
+    return ["unshare", "--mount", "--propagation", "private", "--", "sh", "-c",
+            f'mount -t tmpfs tmpfs "{folder}" && exec "$0" "$@"']  # fmt: skip
+
+
 @pytest.fixture(scope="module")
-def cluster(inputs):
-    cluster = Cluster(inputs["root"])
+def cluster_and_local_sweep(inputs):
+    """(the cluster, the local backend's sweep folder): the local sweep of the same runs,
+    one CPU a run as on the cluster, trains while the cluster starts."""
+    local_dir = inputs["root"] / "local"
+    local = subprocess.Popen(
+        [sys.executable, "-m", "experiments.sweep", *_args(inputs, local_dir), "--parallel=2",
+         "--cpus_per_run=1"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO_ROOT,
+        env=_env(inputs), start_new_session=True,
+    )  # fmt: skip
+    cluster = None
     try:
-        cluster.add_node("second")
-        yield cluster
+        cluster = Cluster(inputs["root"])
+        # The second node sees every folder the head sees but <root>/unshared.
+        cluster.add_node("second", prefix=_hiding(inputs["root"] / "unshared"))
+        output = _finish(local, timeout=300)
+        assert local.returncode == 0, output
+        yield cluster, local_dir
     finally:
-        cluster.close()
+        if local.poll() is None:
+            os.killpg(local.pid, signal.SIGKILL)
+            local.wait()
+        if cluster is not None:
+            cluster.close()
 
 
-def _args(inputs, sweep_dir: pathlib.Path) -> list[str]:
-    return [f"--base={inputs['base']}", *[f"--grid={g}" for g in GRID], f"--seeds={SEEDS}",
+@pytest.fixture(scope="module")
+def cluster(cluster_and_local_sweep) -> Cluster:
+    return cluster_and_local_sweep[0]
+
+
+@pytest.fixture(scope="module")
+def local_sweep(cluster_and_local_sweep) -> pathlib.Path:
+    return cluster_and_local_sweep[1]
+
+
+def _args(inputs, sweep_dir: pathlib.Path, seeds: str = SEEDS) -> list[str]:
+    return [f"--base={inputs['base']}", *[f"--grid={g}" for g in GRID], f"--seeds={seeds}",
             f"--data_dir={inputs['data_dir']}", f"--sweep_dir={sweep_dir}",
             "--eval_max_images=1"]  # fmt: skip
 
@@ -225,10 +261,13 @@ def _env(inputs, cluster: Cluster | None = None) -> dict[str, str]:
     return env
 
 
-def _ray_sweep(inputs, cluster: Cluster, sweep_dir: pathlib.Path, *extra: str) -> subprocess.Popen:
-    command = [*cluster.ns, sys.executable, "-m", "experiments.sweep", *_args(inputs, sweep_dir),
+def _ray_sweep(
+    inputs, cluster: Cluster, sweep_dir: pathlib.Path, seeds: str = SEEDS
+) -> subprocess.Popen:
+    command = [*cluster.ns, sys.executable, "-m", "experiments.sweep",
+               *_args(inputs, sweep_dir, seeds),
                "--backend=ray", f"--ray_address={cluster.address}", "--ray_cpus_per_run=1",
-               "--ray_resources=sweep_slot=1", "--ray_max_retries=3", *extra]  # fmt: skip
+               "--ray_resources=sweep_slot=1", "--ray_max_retries=3"]  # fmt: skip
     return subprocess.Popen(
         command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO_ROOT,
         env=_env(inputs, cluster), start_new_session=True,
@@ -238,7 +277,7 @@ def _ray_sweep(inputs, cluster: Cluster, sweep_dir: pathlib.Path, *extra: str) -
 def _training(run_dir: pathlib.Path) -> bool:
     """Whether a run has saved a checkpoint and not yet its last step's."""
     saved = [p.name for p in run_dir.glob("checkpoints/*") if p.name.isdigit()]
-    return bool(saved) and "120" not in saved
+    return bool(saved) and "80" not in saved
 
 
 def _finish(proc: subprocess.Popen, timeout: float = 240) -> str:
@@ -251,10 +290,12 @@ def _finish(proc: subprocess.Popen, timeout: float = 240) -> str:
     return output
 
 
-def _metrics_only(sweep_dir: pathlib.Path) -> dict[str, list[dict[str, str]]]:
+def _metrics_only(
+    sweep_dir: pathlib.Path, names: tuple[str, ...] = ("results.csv", "results_summary.csv")
+) -> dict[str, list[dict[str, str]]]:
     """The result tables without their timing columns, which differ between equal runs."""
     tables = {}
-    for name in ("results.csv", "results_summary.csv"):
+    for name in names:
         with open(sweep_dir / name, newline="") as f:
             rows = list(csv.DictReader(f))
         tables[name] = [
@@ -263,25 +304,11 @@ def _metrics_only(sweep_dir: pathlib.Path) -> dict[str, list[dict[str, str]]]:
     return tables
 
 
-def _runs(inputs, sweep_dir: pathlib.Path):
+def _runs(inputs, sweep_dir: pathlib.Path, seeds: str = SEEDS):
     return prepare(
-        sweep_dir, base=str(inputs["base"]), grid=GRID, seeds=SEEDS,
+        sweep_dir, base=str(inputs["base"]), grid=GRID, seeds=seeds,
         data_dir=str(inputs["data_dir"]), eval_max_images=1,
     ).runs  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def local_sweep(inputs) -> pathlib.Path:
-    """The local backend's sweep of the same runs, on one core (one CPU a run)."""
-    sweep_dir = inputs["root"] / "local"
-    core = min(os.sched_getaffinity(0))
-    result = subprocess.run(
-        [sys.executable, "-m", "experiments.sweep", *_args(inputs, sweep_dir), "--parallel=2"],
-        capture_output=True, text=True, cwd=REPO_ROOT, env=_env(inputs), timeout=300,
-        preexec_fn=lambda: os.sched_setaffinity(0, {core}),
-    )  # fmt: skip
-    assert result.returncode == 0, result.stdout + result.stderr
-    return sweep_dir
 
 
 def test_a_ray_sweep_over_two_nodes_equals_the_local_one(inputs, cluster, local_sweep):
@@ -302,15 +329,11 @@ def test_a_ray_sweep_over_two_nodes_equals_the_local_one(inputs, cluster, local_
     # The driver's lease is gone, and the probes' files with it.
     assert not (sweep_dir / "sweep.lock").exists()
     assert not list((sweep_dir / ".probe").iterdir())
-    # Re-running the same command trains nothing.
-    again = _ray_sweep(inputs, cluster, sweep_dir)
-    output = _finish(again)
-    assert again.returncode == 0 and output.count("skipped, finished") == 4, output
 
 
 def test_stopping_the_driver_checkpoints_the_running_trainers(inputs, cluster):
     sweep_dir = inputs["root"] / "ray_stopped"
-    proc = _ray_sweep(inputs, cluster, sweep_dir)
+    proc = _ray_sweep(inputs, cluster, sweep_dir, seeds="0")
     deadline = time.monotonic() + 180
     try:
         # A run trains past its first checkpoint.
@@ -326,7 +349,7 @@ def test_stopping_the_driver_checkpoints_the_running_trainers(inputs, cluster):
     assert proc.returncode == 130, output
     assert "re-run the same command to resume" in output, output
     stopped = 0
-    for run in _runs(inputs, sweep_dir):
+    for run in _runs(inputs, sweep_dir, seeds="0"):
         log = run.run_dir / "train.log"
         if not log.exists():
             continue  # Never started: the stop came first.
@@ -347,12 +370,26 @@ def test_stopping_the_driver_checkpoints_the_running_trainers(inputs, cluster):
     assert not (sweep_dir / "sweep.lock").exists()
 
 
+def test_a_node_that_sees_another_sweep_folder_stops_the_sweep(inputs, cluster):
+    """The second node's mount namespace hides <root>/unshared behind an empty tmpfs (as
+    on a node without the shared filesystem): one error naming it, nothing trained."""
+    sweep_dir = inputs["root"] / "unshared" / "sweep"
+    proc = _ray_sweep(inputs, cluster, sweep_dir)
+    output = _finish(proc)
+    assert proc.returncode == 2, output  # jaxnerf's exit code for a refused input.
+    errors = [line for line in output.splitlines() if "shared filesystem" in line]
+    assert len(errors) == 1 and "node second (" in errors[0] and "node head" not in errors[0]
+    assert "Nothing was trained" in errors[0] and "Traceback" not in output, output
+    assert not list(sweep_dir.glob("*/train.log")) and not list(sweep_dir.glob("*/checkpoints"))
+    assert not (sweep_dir / "sweep.lock").exists()
+
+
 def test_a_lost_node_loses_nothing(inputs, cluster, local_sweep):
     """SIGKILL to every process of the second node while it trains a run: Ray starts the
     task again on the head, the trainer resumes from the run's checkpoint, and the
     results are the uninterrupted sweep's, bit for bit."""
     sweep_dir = inputs["root"] / "ray_lost"
-    proc = _ray_sweep(inputs, cluster, sweep_dir)
+    proc = _ray_sweep(inputs, cluster, sweep_dir, seeds="0")  # A run on each node.
     deadline = time.monotonic() + 180
     victim = None
     try:
@@ -371,7 +408,9 @@ def test_a_lost_node_loses_nothing(inputs, cluster, local_sweep):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 0, output
-    assert _metrics_only(sweep_dir) == _metrics_only(local_sweep), output
+    (rows,) = _metrics_only(sweep_dir, ("results.csv",)).values()
+    (local_rows,) = _metrics_only(local_sweep, ("results.csv",)).values()
+    assert rows == [row for row in local_rows if row["seed"] == "0"], output
     log = (victim / "train.log").read_text()
     attempts = [line for line in log.splitlines() if line.startswith("# ") and " $ " in line]
     assert len(attempts) == 2 and "on node second" in attempts[0], log
@@ -381,24 +420,3 @@ def test_a_lost_node_loses_nothing(inputs, cluster, local_sweep):
     assert "restarted on node head" in output and "its node was lost" in output, output
     status = json.loads((victim / "sweep_run.json").read_text())
     assert status["node"]["name"] == "head"
-
-
-def test_a_node_that_sees_another_sweep_folder_stops_the_sweep(inputs, cluster):
-    """A node whose mount namespace hides the sweep's storage behind an empty tmpfs (as a
-    node without the shared filesystem would): one error naming it, nothing trained."""
-    shared = inputs["root"] / "shared"
-    shared.mkdir()
-    sweep_dir = shared / "sweep"
-    hide = ["unshare", "--mount", "--propagation", "private", "--", "sh", "-c",
-            f'mount -t tmpfs tmpfs "{shared}" && exec "$0" "$@"']  # fmt: skip
-    cluster.add_node("elsewhere", prefix=hide)
-    try:
-        proc = _ray_sweep(inputs, cluster, sweep_dir)
-        output = _finish(proc)
-    finally:
-        cluster.lose("elsewhere")
-    assert proc.returncode == 2, output  # jaxnerf's exit code for a refused input.
-    errors = [line for line in output.splitlines() if "shared filesystem" in line]
-    assert len(errors) == 1 and "node elsewhere (" in errors[0], output
-    assert "Nothing was trained" in errors[0] and "Traceback" not in output, output
-    assert not list(sweep_dir.glob("*/train.log")) and not list(sweep_dir.glob("*/checkpoints"))

@@ -40,6 +40,15 @@ training an earlier sweep finished is evaluated alone, `python -m jaxnerf.eval
 JAX_COMPILATION_CACHE_DIR=<sweep_dir>/jax_cache unless it is set, so the runs of a
 setting's seeds share their compiles, which on CPU are a good part of a short run.
 
+Backends. --backend=local (the default) runs the children on this machine, --parallel
+at a time (--cpus_per_run=N pins each to N free cores). --backend=ray runs each as a
+task on a Ray cluster (--ray_address: host:port, auto, or local for a private one),
+with --ray_cpus_per_run cores and --ray_gpus_per_run GPUs each; the run folders must be
+on storage every node sees, which a probe on every node checks first. A run whose node
+is lost starts again elsewhere (--ray_max_retries) from its checkpoint. Either way one
+sweep works in a folder at a time (its lease, sweep.lock). docs/sweeps.md, "On a
+cluster", says more.
+
 Skipping and resuming. A run is finished when eval_test_<max_steps>/metrics.json exists
 and sweep_run.json records that it was made with this --eval_max_images. Re-running the
 same command skips finished runs, only evaluates runs whose training finished
@@ -63,109 +72,9 @@ Over several scenes, the tables have a "scene" column (per-scene rows) and
 results_scene_mean.csv (and results.md) the mean over the scenes of each setting.
 """
 
-# The package re-exports the names of experiments/sweep.py, the one module it was. Its
-# modules, each importing only those before it: grid (the swept values), base (the
-# base flagfile and scene), plan (runs, names, hashes), state (a run's files), runner
-# (the locked child processes), results and report (the tables and plots), cli (the
-# flags and main; __main__ runs it). The docstring above is --help's usage text.
-
-from experiments.sweep.axes import (
-    MANAGED_FIELDS,
-    Axis,
-    Point,
-    check_field,
-    field_types,
-    format_value,
-    parse_assignment,
-    parse_grid,
-    parse_seeds,
-    parse_sets,
-    parse_value,
-    parse_variants,
-)
-from experiments.sweep.base import (
-    check_scene,
-    read_base,
-    resolve_data_dir,
-    scene_candidates,
-    scene_problem,
-)
-from experiments.sweep.cli import define_flags, main
-from experiments.sweep.plan import (
-    HASH_LENGTH,
-    MAX_NAME_LENGTH,
-    NOT_HASHED,
-    Plan,
-    Run,
-    config_hash,
-    folder_name,
-    prepare,
-)
-from experiments.sweep.report import TIMING_COLUMNS, write_plots, write_results, write_tables
-from experiments.sweep.results import (
-    RunResult,
-    SceneMean,
-    SettingSummary,
-    collect_results,
-    mean_over_scenes,
-    summarize,
-)
-from experiments.sweep.runner import Sweeper, child_env
-from experiments.sweep.state import (
-    STATUS_FILE,
-    config_conflict,
-    is_finished,
-    median_rays_per_sec,
-    read_eval,
-    read_status,
-    write_run_flags,
-)
-
-__all__ = [
-    "HASH_LENGTH",
-    "MANAGED_FIELDS",
-    "MAX_NAME_LENGTH",
-    "NOT_HASHED",
-    "STATUS_FILE",
-    "TIMING_COLUMNS",
-    "Axis",
-    "Plan",
-    "Point",
-    "Run",
-    "RunResult",
-    "SceneMean",
-    "SettingSummary",
-    "Sweeper",
-    "check_field",
-    "check_scene",
-    "child_env",
-    "collect_results",
-    "config_conflict",
-    "config_hash",
-    "define_flags",
-    "field_types",
-    "folder_name",
-    "format_value",
-    "is_finished",
-    "main",
-    "mean_over_scenes",
-    "median_rays_per_sec",
-    "parse_assignment",
-    "parse_grid",
-    "parse_seeds",
-    "parse_sets",
-    "parse_value",
-    "parse_variants",
-    "prepare",
-    "read_base",
-    "read_eval",
-    "read_status",
-    "resolve_data_dir",
-    "scene_candidates",
-    "scene_problem",
-    "summarize",
-    "write_plots",
-    "write_results",
-    "write_run_flags",
-    "write_tables",
-]
+# The modules, each importing only those before it: axes (the swept values), base (the
+# base flagfile and scene), plan (runs, names, hashes), state (a run's files), locks (the
+# sweep's lease, run locks, CPU slots), child (a child process and its log), runner (the
+# Sweeper and the local backend), node and ray_backend (the Ray backend's two sides),
+# results and report (the tables and plots), cli (the flags and main; __main__ runs
+# it). Import from the module that defines a name; this docstring is --help's usage.

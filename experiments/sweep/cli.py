@@ -58,6 +58,12 @@ def define_flags() -> None:
     )
     flags.DEFINE_integer("eval_max_images", 0, "Test images evaluated per run (0: all).")
     flags.DEFINE_integer("parallel", 1, "Runs at a time (each its own processes).")
+    flags.DEFINE_integer(
+        "cpus_per_run",
+        0,
+        "Local backend: pin each run to this many free cores (0: every run uses every "
+        "core, as a plain jaxnerf.train does). The thread count changes a run's last bits.",
+    )
     flags.DEFINE_bool("dry_run", False, "List the runs and their state, then exit.")
     flags.DEFINE_enum(
         "backend",
@@ -113,10 +119,12 @@ def _ray_options(FLAGS) -> RayOptions:
     )
 
 
-def _run(plan: Plan, parallel: int, ray_options: RayOptions | None) -> dict[str, str]:
+def _run(
+    plan: Plan, parallel: int, cpus_per_run: int, ray_options: RayOptions | None
+) -> dict[str, str]:
     """Runs the plan on its backend; run name -> outcome."""
     if ray_options is None:
-        return Sweeper(plan, parallel).run_all()
+        return Sweeper(plan, parallel, cpus_per_run=cpus_per_run).run_all()
     backend = RayBackend(plan, ray_options)
     print(backend.connect(), flush=True)
     try:
@@ -133,6 +141,8 @@ def main(argv: list[str]) -> None:
         logging.set_verbosity(logging.WARNING)
     if FLAGS.parallel < 1:
         raise ConfigError(f"--parallel must be >= 1, got {FLAGS.parallel}.")
+    if FLAGS.cpus_per_run < 0:
+        raise ConfigError(f"--cpus_per_run must be >= 0, got {FLAGS.cpus_per_run}.")
     ray_options = _ray_options(FLAGS) if FLAGS.backend == "ray" else None
     plan = prepare(
         sweep_dir=FLAGS.sweep_dir,
@@ -168,7 +178,7 @@ def main(argv: list[str]) -> None:
             plan.sweep_dir / "sweep.json",
             {**plan.description, "command": command, "runs": [r.name for r in plan.runs]},
         )
-        outcomes = _run(plan, FLAGS.parallel, ray_options)
+        outcomes = _run(plan, FLAGS.parallel, FLAGS.cpus_per_run, ray_options)
     written, note = write_results(plan, command)
     counts = {o: list(outcomes.values()).count(o) for o in sorted(set(outcomes.values()))}
     print(

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
+import os
 import pathlib
 import signal
 import subprocess
@@ -25,7 +26,7 @@ from typing import Any, Protocol
 
 from experiments.run_folders import is_finite_number, newest_test_metrics
 from experiments.sweep.child import child_env, run_logged
-from experiments.sweep.locks import RunLock
+from experiments.sweep.locks import CpuSlots, RunLock
 from experiments.sweep.plan import Plan, Run
 from experiments.sweep.state import (
     STATUS_FILE,
@@ -83,8 +84,9 @@ class LocalBackend:
 
     name = "local"
 
-    def __init__(self, sweep_dir: pathlib.Path, parallel: int = 1):
+    def __init__(self, sweep_dir: pathlib.Path, parallel: int = 1, cpus_per_run: int = 0):
         self.parallel = parallel
+        self.cpus_per_run = cpus_per_run  # 0: every core of the machine for each child.
         self.env = child_env(sweep_dir)
         self.stopping = False
         self._live: set[subprocess.Popen] = set()
@@ -115,17 +117,22 @@ class LocalBackend:
                 return proc
 
         proc_box: list[subprocess.Popen] = []
+        slots = CpuSlots(self.cpus_per_run) if self.cpus_per_run else None
         try:
             returncode, seconds = run_logged(
                 command,
                 log_path,
                 env=self.env,
-                pass_fds=(held.fd,),
+                where=f"cores {','.join(map(str, slots.cores))}" if slots else "",
+                pass_fds=(held.fd, *(slots.fds if slots else ())),
+                preexec_fn=(lambda: os.sched_setaffinity(0, slots.cores)) if slots else None,
                 start=start,
                 on_start=proc_box.append,
                 on_line=on_line,
             )
         finally:
+            if slots:
+                slots.close()
             with self._live_lock:
                 self._live.difference_update(proc_box)
         if not proc_box:  # A stop request came before the child could start.
@@ -154,9 +161,15 @@ def _elapsed(seconds: float) -> str:
 class Sweeper:
     """Works through a plan's runs on a backend and stops them on a signal."""
 
-    def __init__(self, plan: Plan, parallel: int = 1, backend: Backend | None = None):
+    def __init__(
+        self,
+        plan: Plan,
+        parallel: int = 1,
+        backend: Backend | None = None,
+        cpus_per_run: int = 0,
+    ):
         self.plan = plan
-        self.backend = backend or LocalBackend(plan.sweep_dir, parallel)
+        self.backend = backend or LocalBackend(plan.sweep_dir, parallel, cpus_per_run)
         self.stop = threading.Event()
         self._print_lock = threading.Lock()
         self._start = time.monotonic()

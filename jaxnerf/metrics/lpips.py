@@ -69,6 +69,13 @@ class Backbone:
             out[i] = count
         return [out[i] for i in self.taps]
 
+    def min_side(self) -> int:
+        """The smallest image side whose last feature map has at least one pixel."""
+        side = 1
+        while self.output_size(side) < 1:
+            side += 1
+        return side
+
     def output_size(self, size: int) -> int:
         """The side of the last feature map for an input side (< 1: too small)."""
         for layer in self.layers:

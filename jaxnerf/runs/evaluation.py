@@ -96,12 +96,14 @@ def _summary(rows: list[dict], split_name: str, step: int, seconds: float) -> di
     return result
 
 
-def lpips_metric(weights: str | None):
+def lpips_metric(weights: str | None, height: int = 0, width: int = 0):
     """(LPIPS of a render against its ground truth, or None; what metrics.json records
-    of the weights) for --lpips_weights=weights (lpips_weights_source).
+    of the weights) for --lpips_weights=weights (lpips_weights_source), on images of
+    height x width (0: unchecked).
 
-    Without weights, says once that LPIPS is not computed and how to get them.
-    Raises DataError for a weights file that is missing or malformed.
+    Without weights, says once that LPIPS is not computed and how to get them; so it
+    does for images smaller than the network takes, where the record says why
+    ("skipped"). Raises DataError for a weights file that is missing or malformed.
     """
     path, source = lpips_weights_source(weights)
     if path is None:
@@ -110,6 +112,14 @@ def lpips_metric(weights: str | None):
         return None, {"source": source}
     backbone, params = lpips.load_weights(path)
     record = {"path": str(pathlib.Path(path).resolve()), "backbone": backbone, "source": source}
+    need = lpips.BACKBONES[backbone].min_side()
+    if height and width and min(height, width) < need:
+        why = (
+            f"the images are {width}x{height} and LPIPS {backbone} needs at least "
+            f"{need} pixels a side"
+        )
+        print(f"LPIPS not computed: {why}; PSNR and SSIM only.", flush=True)
+        return None, {**record, "skipped": why}
     return (lambda rgb, truth: float(lpips.lpips(params, np.clip(rgb, 0.0, 1.0), truth))), record
 
 
@@ -166,7 +176,7 @@ def evaluate(
             "window needs at least that many in each direction. Evaluate at a smaller "
             "--factor (or a larger --image_width)."
         )
-    lpips_of, lpips_record = lpips_metric(lpips_weights)
+    lpips_of, lpips_record = lpips_metric(lpips_weights, split.height, split.width)
     count = len(split.names) if max_images <= 0 else min(max_images, len(split.names))
     out_dir = pathlib.Path(out_root or config.train_dir) / f"eval_{split_name}_{step}"
     writes = devices.is_main_process()
