@@ -40,7 +40,12 @@ FOREIGN_FLAGS = {
     "no-deps": "pip's (pip install --no-deps)",
     "xla_force_host_platform_device_count": "XLA's, in XLA_FLAGS",
     "testskip": "the NeRF paper code's DeepVoxels option",
-}
+    # docs/sweeps.md, "On a cluster": starting Ray by hand and on SLURM.
+    **{flag: "Ray's (ray start, ray get-auth-token)" for flag in (
+        "address", "block", "generate", "head", "node-ip-address", "num-cpus", "num-gpus",
+        "port", "resources", "node-name")},
+    **{flag: "SLURM's (srun)" for flag in ("nodes", "ntasks", "exclude")},
+}  # fmt: skip
 
 # Pages a doc may link to before they are written: the path and who writes it.
 # The sweep writes a `run.flags` into each run folder: a file name, not a preset.

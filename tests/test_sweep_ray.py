@@ -18,16 +18,14 @@ import json
 import os
 import pathlib
 import re
-import secrets
-import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 
 import pytest
 
+from experiments.ray_cluster import LocalCluster
 from experiments.sweep.plan import prepare
 from experiments.sweep.report import TIMING_COLUMNS
 from jaxnerf.scenes import builtin as scene
@@ -36,7 +34,6 @@ pytestmark = pytest.mark.slow
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-RAY = str(pathlib.Path(sys.executable).parent / "ray")
 
 # A tiny network at a batch that makes a step some tens of milliseconds on one core, so
 # that a run trains for seconds after its first checkpoint: time to stop or kill it.
@@ -59,135 +56,13 @@ GRID = ["num_freqs_xyz=0,2"]
 SEEDS = "0,1"
 
 
-def _session_pids(sid: int) -> list[int]:
-    """Every live process of session sid (a `ray start` we made is its session leader)."""
-    pids = []
-    for entry in pathlib.Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        fields = stat.rsplit(")", 1)[1].split()
-        if int(fields[3]) == sid and fields[0] != "Z":
-            pids.append(int(entry.name))
-    return pids
-
-
-def _kill_session(sid: int, sig: int = signal.SIGKILL) -> None:
-    for pid in _session_pids(sid):
-        try:
-            os.kill(pid, sig)
-        except ProcessLookupError:
-            pass
-
-
-def _stop_session(proc: subprocess.Popen) -> None:
-    """SIGTERM to a `ray start --block` (it stops its node), then SIGKILL to whatever of
-    its session is left."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            pass
-    deadline = time.monotonic() + 10
-    while _session_pids(proc.pid) and time.monotonic() < deadline:
-        _kill_session(proc.pid)
-        time.sleep(0.2)
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait()
-
-
-class Cluster:
-    """A head and nodes in one private network namespace; `ns` prefixes a command."""
-
-    def __init__(self, root: pathlib.Path):
-        self.root = root
-        # Short: Ray's unix sockets live under it, and their paths are limited to 107.
-        self.temp = pathlib.Path(tempfile.mkdtemp(prefix="jr", dir="/tmp"))
-        token = self.temp / "token"
-        token.write_text(secrets.token_hex(32))
-        token.chmod(0o600)
-        self.env = dict(
-            os.environ,
-            JAX_PLATFORMS="cpu",
-            RAY_AUTH_TOKEN_PATH=str(token),
-            # A lost node is declared dead within a few seconds, not half a minute.
-            RAY_health_check_period_ms="500",
-            RAY_health_check_timeout_ms="1000",
-            RAY_health_check_failure_threshold="3",
-            RAY_BACKEND_LOG_LEVEL="error",
-        )
-        self.nodes: dict[str, subprocess.Popen] = {}
-        holder_code = (
-            "import signal, sys; from experiments.sweep.ray_backend import "
-            "enter_private_network as enter; sys.exit(3) if not enter() else None; "
-            "print('ready', flush=True); signal.pause()"
-        )
-        self.holder = subprocess.Popen(
-            [sys.executable, "-c", holder_code], cwd=REPO_ROOT, stdout=subprocess.PIPE,
-            text=True, start_new_session=True,
-        )  # fmt: skip
-        ready = self.holder.stdout.readline()
-        if ready.strip() != "ready":
-            self.holder.wait()
-            self.close()
-            why = "cannot make a network namespace (needs root: CAP_SYS_ADMIN)"
-            if os.environ.get("CI"):
-                pytest.fail(f"The Ray cluster tests {why}.")
-            pytest.skip(why)
-        self.ns = ["nsenter", f"--net=/proc/{self.holder.pid}/ns/net", "--"]
-        self.address = self._start_head()
-
-    def _start(self, name: str, args: list[str], prefix: list[str] = ()) -> subprocess.Popen:
-        log = open(self.temp / f"{name}.log", "w")
-        command = [*self.ns, *prefix, RAY, "start", "--block", "--num-cpus=1",
-                   '--resources={"sweep_slot": 1}', f"--node-name={name}",
-                   "--disable-usage-stats", *args]  # fmt: skip
-        proc = subprocess.Popen(
-            command, stdout=log, stderr=subprocess.STDOUT, env=self.env, start_new_session=True
-        )
-        self.nodes[name] = proc
-        return proc
-
-    def _wait_log(self, name: str, pattern: str) -> re.Match:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            text = (self.temp / f"{name}.log").read_text()
-            found = re.search(pattern, text)
-            if found:
-                return found
-            assert self.nodes[name].poll() is None, text
-            time.sleep(0.2)
-        raise AssertionError(f"node {name} did not start: {text}")
-
-    def _start_head(self) -> str:
-        self._start(
-            "head", ["--head", "--port=0", "--include-dashboard=false", f"--temp-dir={self.temp}"]
-        )
-        return self._wait_log("head", r"--address='([^']+)'").group(1)
-
-    def add_node(self, name: str, prefix: list[str] = ()) -> None:
-        self._start(name, [f"--address={self.address}"], prefix)
-        self._wait_log(name, "Ray runtime started")
-
-    def lose(self, name: str) -> None:
-        """The node's machine gone: SIGKILL to every process of its session at once."""
-        proc = self.nodes.pop(name)
-        _kill_session(proc.pid)
-        proc.wait()
-
-    def close(self) -> None:
-        for proc in reversed(list(self.nodes.values())):
-            _stop_session(proc)
-        self.nodes.clear()
-        if self.holder.poll() is None:
-            os.killpg(self.holder.pid, signal.SIGKILL)
-            self.holder.wait()
-        shutil.rmtree(self.temp, ignore_errors=True)
+def _cluster() -> LocalCluster:
+    try:
+        return LocalCluster(cpus_per_node=1, private_network=True)
+    except RuntimeError as e:
+        if os.environ.get("CI"):
+            pytest.fail(f"The Ray cluster tests {e}.")
+        pytest.skip(str(e))
 
 
 @pytest.fixture(scope="module")
@@ -222,7 +97,7 @@ def cluster_and_local_sweep(inputs):
     )  # fmt: skip
     cluster = None
     try:
-        cluster = Cluster(inputs["root"])
+        cluster = _cluster()
         # The second node sees every folder the head sees but <root>/unshared.
         cluster.add_node("second", prefix=_hiding(inputs["root"] / "unshared"))
         output = _finish(local, timeout=300)
@@ -237,7 +112,7 @@ def cluster_and_local_sweep(inputs):
 
 
 @pytest.fixture(scope="module")
-def cluster(cluster_and_local_sweep) -> Cluster:
+def cluster(cluster_and_local_sweep) -> LocalCluster:
     return cluster_and_local_sweep[0]
 
 
@@ -252,7 +127,7 @@ def _args(inputs, sweep_dir: pathlib.Path, seeds: str = SEEDS) -> list[str]:
             "--eval_max_images=1"]  # fmt: skip
 
 
-def _env(inputs, cluster: Cluster | None = None) -> dict[str, str]:
+def _env(inputs, cluster: LocalCluster | None = None) -> dict[str, str]:
     env = dict(cluster.env if cluster else os.environ, JAX_PLATFORMS="cpu")
     env.update(
         JAX_COMPILATION_CACHE_DIR=str(inputs["cache"]),
@@ -262,7 +137,7 @@ def _env(inputs, cluster: Cluster | None = None) -> dict[str, str]:
 
 
 def _ray_sweep(
-    inputs, cluster: Cluster, sweep_dir: pathlib.Path, seeds: str = SEEDS
+    inputs, cluster: LocalCluster, sweep_dir: pathlib.Path, seeds: str = SEEDS
 ) -> subprocess.Popen:
     command = [*cluster.ns, sys.executable, "-m", "experiments.sweep",
                *_args(inputs, sweep_dir, seeds),

@@ -1,0 +1,212 @@
+"""A Ray cluster of several nodes on this machine, to try or measure --backend=ray.
+
+    python -m experiments.ray_cluster --nodes=2 --cpus_per_node=1 -- \\
+        python -m experiments.sweep --flagfile=experiments/sweeps/smoke.flags \\
+        --backend=ray --ray_address={address} --ray_cpus_per_run=1
+
+starts a head and --nodes - 1 more nodes (`ray start --block`, each its own process
+session, each with --cpus_per_node CPUs and one `sweep_slot` resource per CPU), runs
+the command with {address} replaced by the head's, prints its wall time, and stops
+every node it started by its session id. As root, the nodes and the command run in a
+network namespace that holds only loopback, so nothing they open is reachable from
+another machine (Ray binds every interface whatever --node-ip-address says); elsewhere
+the cluster listens where Ray binds it, guarded by a fresh token of its own. The tests
+(tests/test_sweep_ray.py) start their clusters with LocalCluster too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import re
+import secrets
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+from absl import app, flags
+
+from jaxnerf.errors import ConfigError, run_main
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+RAY = str(pathlib.Path(sys.executable).parent / "ray")
+_HOLDER = (
+    "import signal, sys; from experiments.sweep.ray_backend import enter_private_network; "
+    "sys.exit(3) if not enter_private_network() else None; print('ready', flush=True); "
+    "signal.pause()"
+)
+
+
+def session_pids(sid: int) -> list[int]:
+    """Every live process of session sid (a `ray start` we made is its session leader)."""
+    pids = []
+    for entry in pathlib.Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat.rsplit(")", 1)[1].split()
+        if int(fields[3]) == sid and fields[0] != "Z":
+            pids.append(int(entry.name))
+    return pids
+
+
+def kill_session(sid: int, sig: int = signal.SIGKILL) -> None:
+    for pid in session_pids(sid):
+        try:
+            os.kill(pid, sig)
+        except ProcessLookupError:
+            pass
+
+
+def stop_session(proc: subprocess.Popen) -> None:
+    """SIGTERM to a `ray start --block` (it stops its node), then SIGKILL to whatever of
+    its session is left."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            pass
+    deadline = time.monotonic() + 10
+    while session_pids(proc.pid) and time.monotonic() < deadline:
+        kill_session(proc.pid)
+        time.sleep(0.2)
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
+class LocalCluster:
+    """A head and nodes on this machine; `ns` prefixes a command to run it beside them
+    (in their network namespace, where there is one); `env` holds their token.
+
+    private_network: require the loopback-only namespace (RuntimeError without it).
+    """
+
+    def __init__(self, cpus_per_node: int = 1, private_network: bool = True):
+        self.cpus_per_node = cpus_per_node
+        # Short: Ray's unix sockets live under it, and their paths are limited to 107.
+        self.temp = pathlib.Path(tempfile.mkdtemp(prefix="jr", dir="/tmp"))
+        token = self.temp / "token"
+        token.write_text(secrets.token_hex(32))
+        token.chmod(0o600)
+        self.env = dict(
+            os.environ,
+            RAY_AUTH_TOKEN_PATH=str(token),
+            # A lost node is declared dead within a few seconds, not half a minute.
+            RAY_health_check_period_ms="500",
+            RAY_health_check_timeout_ms="1000",
+            RAY_health_check_failure_threshold="3",
+            RAY_BACKEND_LOG_LEVEL="error",
+        )
+        self.nodes: dict[str, subprocess.Popen] = {}
+        self.holder = subprocess.Popen(
+            [sys.executable, "-c", _HOLDER], cwd=REPO_ROOT, stdout=subprocess.PIPE,
+            text=True, start_new_session=True,
+        )  # fmt: skip
+        self.ns: list[str] = []
+        if self.holder.stdout.readline().strip() == "ready":
+            self.ns = ["nsenter", f"--net=/proc/{self.holder.pid}/ns/net", "--"]
+        else:
+            self.holder.wait()
+            if private_network:
+                self.close()
+                raise RuntimeError("cannot make a network namespace (needs root: CAP_SYS_ADMIN)")
+        self.address = self._start_head()
+
+    def _start(self, name: str, args: list[str], prefix: list[str]) -> subprocess.Popen:
+        log = open(self.temp / f"{name}.log", "w")
+        slots = json.dumps({"sweep_slot": self.cpus_per_node})
+        command = [*self.ns, *prefix, RAY, "start", "--block",
+                   f"--num-cpus={self.cpus_per_node}", f"--resources={slots}",
+                   f"--node-name={name}", "--disable-usage-stats",
+                   "--include-log-monitor=false", *args]  # fmt: skip
+        proc = subprocess.Popen(
+            command, stdout=log, stderr=subprocess.STDOUT, env=self.env, start_new_session=True
+        )
+        self.nodes[name] = proc
+        return proc
+
+    def _wait_log(self, name: str, pattern: str) -> re.Match:
+        deadline = time.monotonic() + 90
+        text = ""
+        while time.monotonic() < deadline:
+            text = (self.temp / f"{name}.log").read_text()
+            found = re.search(pattern, text)
+            if found:
+                return found
+            if self.nodes[name].poll() is not None:
+                break
+            time.sleep(0.2)
+        raise RuntimeError(f"node {name} did not start: {text[-2000:]}")
+
+    def _start_head(self) -> str:
+        args = ["--head", "--port=0", "--include-dashboard=false", f"--temp-dir={self.temp}"]
+        self._start("head", args, [])
+        return self._wait_log("head", r"--address='([^']+)'").group(1)
+
+    def add_node(self, name: str, prefix: list[str] = ()) -> None:
+        """Starts a node (prefix: a command that runs `ray start` in, e.g. a mount
+        namespace of its own) and waits until it has joined."""
+        self._start(name, [f"--address={self.address}"], list(prefix))
+        self._wait_log(name, "Ray runtime started")
+
+    def lose(self, name: str) -> None:
+        """The node's machine gone: SIGKILL to every process of its session at once."""
+        proc = self.nodes.pop(name)
+        kill_session(proc.pid)
+        proc.wait()
+
+    def close(self) -> None:
+        for proc in reversed(list(self.nodes.values())):
+            stop_session(proc)
+        self.nodes.clear()
+        if self.holder.poll() is None:
+            os.killpg(self.holder.pid, signal.SIGKILL)
+            self.holder.wait()
+        shutil.rmtree(self.temp, ignore_errors=True)
+
+
+def define_flags() -> None:
+    flags.DEFINE_integer("nodes", 2, "Nodes of the cluster, the head included.")
+    flags.DEFINE_integer("cpus_per_node", 1, "CPUs (and sweep_slot resources) of each node.")
+
+
+def main(argv: list[str]) -> None:
+    """Runs argv[1:] (after `--`) beside a cluster of --nodes nodes; exits with its code."""
+    FLAGS = flags.FLAGS
+    command = argv[1:]
+    if not command:
+        raise ConfigError("Give the command to run after --, e.g. -- python -m experiments.sweep")
+    if FLAGS.nodes < 1 or FLAGS.cpus_per_node < 1:
+        raise ConfigError("--nodes and --cpus_per_node must be >= 1.")
+    cluster = LocalCluster(FLAGS.cpus_per_node, private_network=False)
+    try:
+        for i in range(1, FLAGS.nodes):
+            cluster.add_node(f"node{i + 1}")
+        where = "a loopback-only network namespace" if cluster.ns else "this machine's network"
+        print(
+            f"{FLAGS.nodes} node(s) of {FLAGS.cpus_per_node} CPU(s) at {cluster.address}, "
+            f"in {where}",
+            flush=True,
+        )
+        command = [part.replace("{address}", cluster.address) for part in command]
+        began = time.monotonic()
+        code = subprocess.run([*cluster.ns, *command], env=cluster.env).returncode
+        print(f"{shlex.join(command)}: exit {code} after {time.monotonic() - began:.1f} s")
+    finally:
+        cluster.close()
+    sys.exit(code)
+
+
+if __name__ == "__main__":
+    define_flags()
+    app.run(lambda argv: run_main(main, argv))
