@@ -1,8 +1,8 @@
 """A Ray cluster of several nodes on this machine, to try or measure --backend=ray.
 
-    python -m experiments.ray_cluster --nodes=2 --cpus_per_node=1 -- \\
-        python -m experiments.sweep --flagfile=experiments/sweeps/smoke.flags \\
-        --backend=ray --ray_address={address} --ray_cpus_per_run=1
+    python -m experiments.ray_cluster --nodes=2 --cpus_per_node=1 --command="python -m \\
+        experiments.sweep --flagfile=experiments/sweeps/smoke.flags --backend=ray \\
+        --ray_address={address} --ray_cpus_per_run=1"
 
 starts a head and --nodes - 1 more nodes (`ray start --block`, each its own process
 session, each with --cpus_per_node CPUs and one `sweep_slot` resource per CPU), runs
@@ -178,14 +178,17 @@ class LocalCluster:
 def define_flags() -> None:
     flags.DEFINE_integer("nodes", 2, "Nodes of the cluster, the head included.")
     flags.DEFINE_integer("cpus_per_node", 1, "CPUs (and sweep_slot resources) of each node.")
+    flags.DEFINE_string(
+        "command", "", "The command to run beside the cluster; {address} is the head's."
+    )
 
 
 def main(argv: list[str]) -> None:
-    """Runs argv[1:] (after `--`) beside a cluster of --nodes nodes; exits with its code."""
+    """Runs --command beside a cluster of --nodes nodes; exits with its exit code."""
     FLAGS = flags.FLAGS
-    command = argv[1:]
+    command = shlex.split(FLAGS.command)
     if not command:
-        raise ConfigError("Give the command to run after --, e.g. -- python -m experiments.sweep")
+        raise ConfigError('--command is required, e.g. --command="python -m experiments.sweep ..."')
     if FLAGS.nodes < 1 or FLAGS.cpus_per_node < 1:
         raise ConfigError("--nodes and --cpus_per_node must be >= 1.")
     cluster = LocalCluster(FLAGS.cpus_per_node, private_network=False)
