@@ -204,14 +204,17 @@ def _flag_uses(page_text: str) -> list[tuple[str | None, str]]:
     uses += [(None, name) for name in FLAG.findall(code_free)]
     for command in _commands(page_text):
         for segment in re.split(r"&&|\|\||[;|&]", command):
-            found = INVOCATION.search(segment)
-            module = None
-            if found:
-                module = found.group(1) or found.group(2)[: -len(".py")].replace("/", ".")
-                segment = segment[found.end() :]
+            # A command may hold another (experiments.ray_cluster --command="python -m
+            # ..."): the flags after each invocation are that app's.
+            found = list(INVOCATION.finditer(segment))
+            if not found:
+                uses += [(None, name) for name in FLAG.findall(segment)]
+            for this, following in zip(found, [*found[1:], None][: len(found)], strict=True):
+                module = this.group(1) or this.group(2)[: -len(".py")].replace("/", ".")
                 if not module.startswith(("jaxnerf.", "experiments.")):
                     module = "foreign"  # pytest, venv, pip, compileall: not ours.
-            uses += [(module, name) for name in FLAG.findall(segment)]
+                part = segment[this.end() : following.start() if following else None]
+                uses += [(module, name) for name in FLAG.findall(part)]
     return uses
 
 
