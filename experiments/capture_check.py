@@ -29,6 +29,7 @@ import imageio.v3 as iio
 import numpy as np
 from absl import app, flags
 
+from experiments import seed_noise
 from experiments.run_folders import newest_test_metrics, training_seconds
 from jaxnerf import devices
 from jaxnerf.errors import ConfigError, run_main
@@ -126,10 +127,10 @@ def train_all(out: pathlib.Path, seeds: list[int]) -> dict[str, list[dict]]:
 
 def _spread(values: list[float], digits: int) -> str:
     """'m ± s' over the seeds (the mean alone for one seed)."""
-    mean = statistics.fmean(values)
-    if len(values) == 1:
-        return f"{mean:.{digits}f}"
-    return f"{mean:.{digits}f} ± {statistics.stdev(values):.{digits}f}"
+    found = seed_noise.spread(values)
+    if found.std is None:
+        return f"{found.mean:.{digits}f}"
+    return f"{found.mean:.{digits}f} ± {found.std:.{digits}f}"
 
 
 def report(out: pathlib.Path, results: dict[str, list[dict]], errors: dict, seeds) -> list[str]:

@@ -54,9 +54,28 @@ def underlying_preset(data_dir: str, argv: Sequence[str]) -> dict | None:
     return None if data_dir or named_flagfile else config_lib.DEMO_PRESET
 
 
+def saved_run_config(train_dir: str, argv: Sequence[str]) -> dict | None:
+    """The config.json of the run folder --train_dir names when no --flagfile is named:
+    the run's own values beneath the command's flags, so that `--train_dir=DIR` alone
+    resumes DIR as it was trained, with no preset beneath (None: no such folder)."""
+    named_flagfile = any(arg.lstrip("-").startswith("flagfile") for arg in argv[1:])
+    path = pathlib.Path(train_dir) / "config.json" if train_dir else None
+    if named_flagfile or path is None or not path.is_file():
+        return None
+    return dataclasses.asdict(Config.load(path))
+
+
 def resolve_config() -> Config:
-    """The run's config: flags, the demo preset for the bare command, a fresh train_dir."""
-    preset = underlying_preset(flags.FLAGS.data_dir, sys.argv)
+    """The run's config: flags over, in this order of precedence, a resumed run's own
+    config.json, or the demo preset for the bare command; a fresh train_dir."""
+    preset = saved_run_config(flags.FLAGS.train_dir, sys.argv)
+    if preset is not None:
+        print(
+            f"Resuming {flags.FLAGS.train_dir} with its own config.json (flags given here "
+            "override it; no preset beneath)."
+        )
+    else:
+        preset = underlying_preset(flags.FLAGS.data_dir, sys.argv)
     config = config_lib.config_from_flags(preset, bounds_reader_of=datasets.bounds_reader_of)
     devices.initialize(config)
     devices.quiet_unless_main_process()

@@ -1,5 +1,6 @@
 """The command-line apps report user errors as one message, exit code 2, no traceback."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -7,8 +8,12 @@ import subprocess
 import sys
 import time
 
+import jax
+import numpy as np
 import pytest
 
+from jaxnerf import train as train_lib
+from jaxnerf.runs import run_folder
 from jaxnerf.scenes import builtin
 
 
@@ -97,3 +102,32 @@ def test_a_stop_signal_outside_training_exits_130_without_a_traceback(capsys, si
     expected = f"jaxnerf: stopped by {name}; files written so far are kept.\n"
     assert capsys.readouterr().err == expected
     assert signal.getsignal(signal.SIGTERM) is handler_before
+
+
+@pytest.mark.slow
+def test_train_dir_alone_resumes_a_run_with_its_own_config(tiny_config, tmp_path):
+    """A run trained from settings far from the demo preset, stopped at step 3, resumed
+    by `jaxnerf.train --train_dir=DIR` alone: no preset beneath, the run's own config,
+    and the final weights of an uninterrupted run, bit for bit."""
+    scene = builtin.write_builtin_scene(
+        tmp_path / "s", image_size=8, num_train=2, num_val=1, num_test=1
+    )
+    config = dataclasses.replace(
+        tiny_config, data_dir=str(scene), max_steps=6, checkpoint_every=3, print_every=1,
+        train_dir=str(tmp_path / "resumed"),
+    )  # fmt: skip
+    train_lib.train(config, until_step=3)
+    result = _run("jaxnerf.train", f"--train_dir={config.train_dir}", cwd=tmp_path)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "with its own config.json" in result.stdout and "demo preset" not in result.stdout
+    assert "Resumed from" in result.stdout and "new values" not in result.stdout
+    straight = train_lib.train(dataclasses.replace(config, train_dir=str(tmp_path / "straight")))
+    saved_config, resumed = run_folder.restore_run(config.train_dir)
+    assert saved_config == config and int(resumed.step) == 6
+    for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(straight.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # A flag given beside it still overrides, and one that changes the run is refused.
+    refused = _run(
+        "jaxnerf.train", f"--train_dir={config.train_dir}", "--net_width=32", cwd=tmp_path
+    )
+    _assert_user_error(refused, "net_width")

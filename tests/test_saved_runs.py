@@ -56,3 +56,18 @@ def test_resuming_it_equals_an_uninterrupted_run_of_todays_code(saved_run, tmp_p
     # Close rather than bit-equal: the saved steps ran on whichever CPU wrote them.
     for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(fresh.params), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.slow
+def test_train_dir_alone_resumes_it(saved_run):
+    import os
+    import subprocess
+    import sys
+
+    result = subprocess.run(
+        [sys.executable, "-m", "jaxnerf.train", f"--train_dir={saved_run}"],
+        capture_output=True, text=True, timeout=120, env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "with its own config.json" in result.stdout and "Resumed from" in result.stdout
+    assert "step 4/4" in result.stdout, result.stdout

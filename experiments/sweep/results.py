@@ -79,9 +79,9 @@ class SettingSummary:
 
 
 def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
-    if not values:
-        return None, None
-    return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else None
+    """(mean, sample std) as seed_noise.spread gives them; (None, None) for none."""
+    found = seed_noise.spread(values)
+    return (found.mean, found.std) if found else (None, None)
 
 
 def summarize(results: Sequence[RunResult]) -> list[SettingSummary]:
