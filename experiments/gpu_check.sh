@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU check (one call of the device tool, under 14 minutes in all):
+# Checks the paper's setup on one GPU, in under 14 minutes of wall time in all:
 #   1. the benchmark on the paper preset at batch 4096;
 #   2. the paper preset trained on lego for 4 minutes of wall time, 8 test views;
 #   3. the paper network with the occupancy sampler (blender_paper_occupancy) trained

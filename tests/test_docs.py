@@ -377,3 +377,24 @@ def test_every_picture_and_record_in_docs_is_named_by_a_page():
     files = [p for p in sorted((REPO_ROOT / "docs").iterdir()) if p.is_file()]
     unnamed = [p.name for p in files if p.suffix != ".md" and p.name not in pages]
     assert not unnamed, f"docs/ holds files no page names: {unnamed}"
+
+
+def _strings(value):
+    if isinstance(value, str):
+        yield value
+    elif isinstance(value, dict):
+        for item in value.values():
+            yield from _strings(item)
+    elif isinstance(value, list):
+        for item in value:
+            yield from _strings(item)
+
+
+@pytest.mark.parametrize("record", sorted((REPO_ROOT / "docs").rglob("*.json")), ids=_relative)
+def test_records_in_docs_hold_no_machines_absolute_paths(record):
+    """A record names files relative to the repository (or by a run's name): another
+    machine's /work/... means nothing to a reader, and gives away where it was made."""
+    import json
+
+    absolute = [s for s in _strings(json.loads(record.read_text())) if s.startswith("/")]
+    assert not absolute, f"{_relative(record)}: {absolute[:3]}"
