@@ -342,6 +342,10 @@ def test_cli_reports_a_bad_flag_in_one_line(tmp_path):
     assert "Traceback" not in result.stderr
     (line,) = result.stderr.strip().splitlines()
     assert line.startswith("jaxnerf: error: --grid=num_freqz_xyz=0,4: unknown config field")
+    # The local backend's flags given to the Ray backend: one line naming Ray's own.
+    result = _sweep_cli("--backend=ray", "--parallel=2", f"--sweep_dir={tmp_path / 's'}")
+    (line,) = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and "--ray_cpus_per_run" in line, result.stderr
 
 
 @pytest.mark.slow

@@ -143,6 +143,11 @@ def main(argv: list[str]) -> None:
         raise ConfigError(f"--parallel must be >= 1, got {FLAGS.parallel}.")
     if FLAGS.cpus_per_run < 0:
         raise ConfigError(f"--cpus_per_run must be >= 0, got {FLAGS.cpus_per_run}.")
+    if FLAGS.backend == "ray" and (FLAGS["parallel"].present or FLAGS.cpus_per_run):
+        raise ConfigError(
+            "--parallel and --cpus_per_run are the local backend's: on Ray, give each run "
+            "--ray_cpus_per_run cores and the cluster runs as many as fit."
+        )
     ray_options = _ray_options(FLAGS) if FLAGS.backend == "ray" else None
     plan = prepare(
         sweep_dir=FLAGS.sweep_dir,
