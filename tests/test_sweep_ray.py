@@ -25,7 +25,7 @@ import time
 
 import pytest
 
-from experiments.ray_cluster import LocalCluster
+from experiments.ray_cluster import LocalCluster, kill_session, session_pids
 from experiments.sweep.plan import prepare
 from experiments.sweep.report import TIMING_COLUMNS
 from jaxnerf.scenes import builtin as scene
@@ -295,3 +295,36 @@ def test_a_lost_node_loses_nothing(inputs, cluster, local_sweep):
     assert "restarted on node head" in output and "its node was lost" in output, output
     status = json.loads((victim / "sweep_run.json").read_text())
     assert status["node"]["name"] == "head"
+
+
+def test_a_private_cluster_listens_on_loopback_and_keeps_its_token_to_itself(
+    inputs, local_sweep, tmp_path
+):
+    """--ray_address=local: the sweep starts its own cluster in a loopback-only network
+    namespace, with a token of its own outside ~/.ray, and gives the local results."""
+    sweep_dir = inputs["root"] / "ray_private"
+    home = tmp_path / "home"
+    home.mkdir()
+    env = dict(_env(inputs), HOME=str(home))
+    env.pop("RAY_AUTH_TOKEN_PATH", None)
+    command = [sys.executable, "-m", "experiments.sweep", *_args(inputs, sweep_dir, "0"),
+               "--backend=ray", "--ray_address=local", "--ray_cpus_per_run=1"]  # fmt: skip
+    proc = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO_ROOT,
+        env=env, start_new_session=True,
+    )  # fmt: skip
+    try:
+        output = _finish(proc)
+        deadline = time.monotonic() + 10
+        while session_pids(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        left = session_pids(proc.pid)
+    finally:
+        kill_session(proc.pid)  # Whatever of the cluster the driver started is left.
+    assert proc.returncode == 0, output
+    assert "private cluster on this machine, listening on 127.0.0.1 only" in output, output
+    assert not (home / ".ray").exists()
+    assert not left, left  # The driver stopped the cluster it started.
+    (rows,) = _metrics_only(sweep_dir, ("results.csv",)).values()
+    (local_rows,) = _metrics_only(local_sweep, ("results.csv",)).values()
+    assert rows == [row for row in local_rows if row["seed"] == "0"], output
