@@ -11,7 +11,7 @@ every node it started by its session id. As root, the nodes and the command run 
 network namespace that holds only loopback, so nothing they open is reachable from
 another machine (Ray binds every interface whatever --node-ip-address says); elsewhere
 the cluster listens where Ray binds it, guarded by a fresh token of its own. The tests
-(tests/test_sweep_ray.py) start their clusters with LocalCluster too.
+(tests/test_cluster_sweeps.py) start their clusters with LocalCluster too.
 """
 
 from __future__ import annotations

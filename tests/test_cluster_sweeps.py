@@ -186,29 +186,14 @@ def _runs(inputs, sweep_dir: pathlib.Path, seeds: str = SEEDS):
     ).runs  # fmt: skip
 
 
-def test_a_ray_sweep_over_two_nodes_equals_the_local_one(inputs, cluster, local_sweep):
+def test_a_ray_sweep_stopped_and_resumed_over_two_nodes_equals_the_local_one(
+    inputs, cluster, local_sweep
+):
+    """SIGTERM to the driver while its runs train on both nodes: the trainers checkpoint,
+    the sweep exits 130 and says how to resume; the same command again resumes them (on
+    whichever node) and gives the local backend's results, bit for bit."""
     sweep_dir = inputs["root"] / "ray"
     proc = _ray_sweep(inputs, cluster, sweep_dir)
-    output = _finish(proc)
-    assert proc.returncode == 0, output
-    assert "Ray: 2 node(s)" in output and output.count(": done: test PSNR") == 4, output
-    assert _metrics_only(sweep_dir) == _metrics_only(local_sweep)
-    nodes = set()
-    for run in _runs(inputs, sweep_dir):
-        status = json.loads((run.run_dir / "sweep_run.json").read_text())
-        nodes.add(status["node"]["name"])
-        # The run's own record of its machine: one core, as it was given.
-        assert status["machine"]["cpu_cores"] == 1 and status["machine"]["cpu_model"]
-        assert re.search(r"running on node (head|second) \(", output)
-    assert nodes == {"head", "second"}, output
-    # The driver's lease is gone, and the probes' files with it.
-    assert not (sweep_dir / "sweep.lock").exists()
-    assert not list((sweep_dir / ".probe").iterdir())
-
-
-def test_stopping_the_driver_checkpoints_the_running_trainers(inputs, cluster):
-    sweep_dir = inputs["root"] / "ray_stopped"
-    proc = _ray_sweep(inputs, cluster, sweep_dir, seeds="0")
     deadline = time.monotonic() + 180
     try:
         # A run trains past its first checkpoint.
@@ -217,32 +202,54 @@ def test_stopping_the_driver_checkpoints_the_running_trainers(inputs, cluster):
             assert time.monotonic() < deadline, "the runs never checkpointed"
             time.sleep(0.02)
         proc.send_signal(signal.SIGTERM)
-        output = _finish(proc, timeout=120)
+        stopped_output = _finish(proc, timeout=120)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130, output
-    assert "re-run the same command to resume" in output, output
-    stopped = 0
-    for run in _runs(inputs, sweep_dir, seeds="0"):
+    assert proc.returncode == 130, stopped_output
+    assert "re-run the same command to resume" in stopped_output, stopped_output
+    stopped = []
+    for run in _runs(inputs, sweep_dir):
         log = run.run_dir / "train.log"
         if not log.exists():
             continue  # Never started: the stop came first.
-        saved = [int(p.name) for p in (run.run_dir / "checkpoints").iterdir() if p.name.isdigit()]
-        status = json.loads((run.run_dir / "sweep_run.json").read_text())
-        if not status["trained"]:
-            stopped += 1
+        saved = [int(p.name) for p in run.run_dir.glob("checkpoints/*") if p.name.isdigit()]
+        if not json.loads((run.run_dir / "sweep_run.json").read_text())["trained"]:
             # The trainer's SIGTERM handler saved the step it had reached (or had it
-            # saved already) before it exited.
+            # saved already) before it exited; one still starting had nothing to save.
             said = re.search(
                 r"SIGTERM: (saved a checkpoint|nothing new to save); the newest checkpoint "
                 r"is step (\d+)",
                 log.read_text(),
             )
-            assert said and int(said.group(2)) == max(saved) >= 1, log.read_text()
-    assert stopped >= 1, output
-    assert output.count("stopped; re-run the sweep to resume it") == stopped, output
+            if said:
+                assert int(said.group(2)) == max(saved) >= 1, log.read_text()
+                stopped.append(run)
+            else:
+                assert "there is no checkpoint yet" in log.read_text() and not saved
+    assert stopped, stopped_output
+    assert stopped_output.count("stopped; re-run the sweep to resume it") >= len(stopped)
     assert not (sweep_dir / "sweep.lock").exists()
+
+    again = _ray_sweep(inputs, cluster, sweep_dir)
+    output = _finish(again)
+    assert again.returncode == 0, output
+    assert "Ray: 2 node(s)" in output, output
+    assert _metrics_only(sweep_dir) == _metrics_only(local_sweep)
+    for run in stopped:
+        resumed = (run.run_dir / "train.log").read_text().split(" $ ")[-1]
+        assert "Resumed from" in resumed, resumed
+    for run in _runs(inputs, sweep_dir):
+        status = json.loads((run.run_dir / "sweep_run.json").read_text())
+        assert status["node"]["name"] in ("head", "second")
+        # The run's own record of its machine: one core, as it was given.
+        assert status["machine"]["cpu_cores"] == 1 and status["machine"]["cpu_model"]
+    # Runs landed on both nodes.
+    both = stopped_output + output
+    assert "running on node head (" in both and "running on node second (" in both, both
+    # The driver's lease is gone, and the probes' files with it.
+    assert not (sweep_dir / "sweep.lock").exists()
+    assert not list((sweep_dir / ".probe").iterdir())
 
 
 def test_a_node_that_sees_another_sweep_folder_stops_the_sweep(inputs, cluster):
