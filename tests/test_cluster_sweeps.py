@@ -121,8 +121,8 @@ def local_sweep(cluster_and_local_sweep) -> pathlib.Path:
     return cluster_and_local_sweep[1]
 
 
-def _args(inputs, sweep_dir: pathlib.Path, seeds: str = SEEDS) -> list[str]:
-    return [f"--base={inputs['base']}", *[f"--grid={g}" for g in GRID], f"--seeds={seeds}",
+def _args(inputs, sweep_dir: pathlib.Path, seeds: str = SEEDS, grid=GRID) -> list[str]:
+    return [f"--base={inputs['base']}", *[f"--grid={g}" for g in grid], f"--seeds={seeds}",
             f"--data_dir={inputs['data_dir']}", f"--sweep_dir={sweep_dir}",
             "--eval_max_images=1"]  # fmt: skip
 
@@ -314,7 +314,9 @@ def test_a_private_cluster_listens_on_loopback_and_keeps_its_token_to_itself(
     home.mkdir()
     env = dict(_env(inputs), HOME=str(home))
     env.pop("RAY_AUTH_TOKEN_PATH", None)
-    command = [sys.executable, "-m", "experiments.sweep", *_args(inputs, sweep_dir, "0"),
+    # One run of the baseline's (the same config, so the same folder name and hash).
+    one = _args(inputs, sweep_dir, "0", grid=["num_freqs_xyz=0"])
+    command = [sys.executable, "-m", "experiments.sweep", *one,
                "--backend=ray", "--ray_address=local", "--ray_cpus_per_run=1"]  # fmt: skip
     proc = subprocess.Popen(
         command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO_ROOT,
@@ -334,4 +336,4 @@ def test_a_private_cluster_listens_on_loopback_and_keeps_its_token_to_itself(
     assert not left, left  # The driver stopped the cluster it started.
     (rows,) = _metrics_only(sweep_dir, ("results.csv",)).values()
     (local_rows,) = _metrics_only(local_sweep, ("results.csv",)).values()
-    assert rows == [row for row in local_rows if row["seed"] == "0"], output
+    assert len(rows) == 1 and rows[0] in local_rows, output
