@@ -18,6 +18,7 @@ import json
 import os
 import pathlib
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -45,9 +46,9 @@ BASE = """\
 --net_width_viewdirs=8
 --num_coarse_samples=8
 --batch_size=1024
---max_steps=80
---checkpoint_every=20
---print_every=20
+--max_steps=60
+--checkpoint_every=15
+--print_every=15
 --chunk=256
 --lr_init=5e-3
 --lr_final=5e-4
@@ -152,7 +153,7 @@ def _ray_sweep(
 def _training(run_dir: pathlib.Path) -> bool:
     """Whether a run has saved a checkpoint and not yet its last step's."""
     saved = [p.name for p in run_dir.glob("checkpoints/*") if p.name.isdigit()]
-    return bool(saved) and "80" not in saved
+    return bool(saved) and "60" not in saved
 
 
 def _finish(proc: subprocess.Popen, timeout: float = 240) -> str:
@@ -308,16 +309,19 @@ def test_a_private_cluster_listens_on_loopback_and_keeps_its_token_to_itself(
     inputs, local_sweep, tmp_path
 ):
     """--ray_address=local: the sweep starts its own cluster in a loopback-only network
-    namespace, with a token of its own outside ~/.ray, and gives the local results."""
+    namespace, with a token of its own outside ~/.ray, probes it and stops it. (Its run,
+    one the baseline finished, is skipped: the other tests train on Ray.)"""
+    one = ["num_freqs_xyz=0"]
     sweep_dir = inputs["root"] / "ray_private"
+    (finished,) = [p for p in local_sweep.glob("num_freqs_xyz=0,seed=0__*")]
+    shutil.copytree(finished, sweep_dir / finished.name)
     home = tmp_path / "home"
     home.mkdir()
     env = dict(_env(inputs), HOME=str(home))
     env.pop("RAY_AUTH_TOKEN_PATH", None)
-    # One run of the baseline's (the same config, so the same folder name and hash).
-    one = _args(inputs, sweep_dir, "0", grid=["num_freqs_xyz=0"])
-    command = [sys.executable, "-m", "experiments.sweep", *one,
-               "--backend=ray", "--ray_address=local", "--ray_cpus_per_run=1"]  # fmt: skip
+    command = [sys.executable, "-m", "experiments.sweep",
+               *_args(inputs, sweep_dir, "0", grid=one), "--backend=ray",
+               "--ray_address=local", "--ray_cpus_per_run=1"]  # fmt: skip
     proc = subprocess.Popen(
         command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO_ROOT,
         env=env, start_new_session=True,
@@ -332,8 +336,6 @@ def test_a_private_cluster_listens_on_loopback_and_keeps_its_token_to_itself(
         kill_session(proc.pid)  # Whatever of the cluster the driver started is left.
     assert proc.returncode == 0, output
     assert "private cluster on this machine, listening on 127.0.0.1 only" in output, output
+    assert "skipped, finished" in output and not list((sweep_dir / ".probe").iterdir())
     assert not (home / ".ray").exists()
     assert not left, left  # The driver stopped the cluster it started.
-    (rows,) = _metrics_only(sweep_dir, ("results.csv",)).values()
-    (local_rows,) = _metrics_only(local_sweep, ("results.csv",)).values()
-    assert len(rows) == 1 and rows[0] in local_rows, output

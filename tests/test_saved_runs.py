@@ -58,16 +58,11 @@ def test_resuming_it_equals_an_uninterrupted_run_of_todays_code(saved_run, tmp_p
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
 
 
-@pytest.mark.slow
-def test_train_dir_alone_resumes_it(saved_run):
-    import os
-    import subprocess
-    import sys
-
-    result = subprocess.run(
-        [sys.executable, "-m", "jaxnerf.train", f"--train_dir={saved_run}"],
-        capture_output=True, text=True, timeout=120, env=dict(os.environ, JAX_PLATFORMS="cpu"),
-    )  # fmt: skip
-    assert result.returncode == 0, result.stdout + result.stderr
-    assert "with its own config.json" in result.stdout and "Resumed from" in result.stdout
-    assert "step 4/4" in result.stdout, result.stdout
+def test_train_dir_alone_takes_its_config_json(saved_run):
+    # `jaxnerf.train --train_dir=DIR` alone lays DIR's config.json beneath the flags
+    # (tests/test_cli.py runs that command); for this older folder it loads whole, the
+    # fields added since at their defaults.
+    preset = train_lib.saved_run_config(str(saved_run), ["jaxnerf.train"])
+    config, _ = run_folder.restore_run(str(saved_run))
+    assert preset == dataclasses.asdict(config)
+    assert train_lib.saved_run_config(str(saved_run), ["x", "--flagfile=f"]) is None
