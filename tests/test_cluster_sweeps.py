@@ -30,29 +30,22 @@ from experiments.ray_cluster import LocalCluster, kill_session, session_pids
 from experiments.sweep.plan import prepare
 from experiments.sweep.report import TIMING_COLUMNS
 from jaxnerf.scenes import builtin as scene
+from tests.test_sweep import TINY_BASE
 
 pytestmark = pytest.mark.slow
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-# A tiny network at a batch that makes a step some tens of milliseconds on one core, so
-# that a run trains for seconds after its first checkpoint: time to stop or kill it.
-BASE = """\
---num_fine_samples=0
---net_depth=2
---net_width=16
---skip_layer=0
---net_width_viewdirs=8
---num_coarse_samples=8
---batch_size=1024
---max_steps=60
---checkpoint_every=15
---print_every=15
---chunk=256
---lr_init=5e-3
---lr_final=5e-4
-"""
+# test_sweep.py's tiny network at a batch that makes a step some tens of milliseconds on
+# one core, so that a run trains for seconds after its first checkpoint: time to stop or
+# kill it.
+_LONGER = {"batch_size": 1024, "max_steps": 60, "checkpoint_every": 15, "print_every": 15}
+BASE = "".join(
+    f"--{name}={_LONGER[name]}\n" if name in _LONGER else line + "\n"
+    for line in TINY_BASE.splitlines()
+    for name in [line.removeprefix("--").split("=")[0]]
+)
 GRID = ["num_freqs_xyz=0,2"]
 SEEDS = "0,1"
 
