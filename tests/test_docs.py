@@ -209,11 +209,12 @@ def _flag_uses(page_text: str) -> list[tuple[str | None, str]]:
             found = list(INVOCATION.finditer(segment))
             if not found:
                 uses += [(None, name) for name in FLAG.findall(segment)]
-            for this, following in zip(found, [*found[1:], None][: len(found)], strict=True):
+            ends = [m.start() for m in found[1:]] + [None]
+            for this, end in zip(found, ends[: len(found)], strict=True):
                 module = this.group(1) or this.group(2)[: -len(".py")].replace("/", ".")
                 if not module.startswith(("jaxnerf.", "experiments.")):
                     module = "foreign"  # pytest, venv, pip, compileall: not ours.
-                part = segment[this.end() : following.start() if following else None]
+                part = segment[this.end() : end]
                 uses += [(module, name) for name in FLAG.findall(part)]
     return uses
 

@@ -103,71 +103,81 @@ def run_child(spec: dict[str, Any], board: Any) -> dict[str, Any]:
     node_names) on this node; {'returncode', 'seconds', 'busy', 'started', 'node',
     'machine'}. board is the driver's StopBoard: each stop request it counts becomes a
     SIGTERM to the child (the first makes a trainer checkpoint and exit)."""
+    node = describe_node(_node_id(), spec["node_names"])
+    run_dir = pathlib.Path(spec["cwd"]) / spec["run_dir"]
+    result: dict[str, Any] = {"busy": False, "started": False, "node": node, "machine": None}
+    with RunLock(run_dir) as lock:
+        if not lock.acquired:
+            return {**result, "busy": True, "returncode": 1, "seconds": 0.0}
+        slots = CpuSlots(spec["cpus"])
+        try:
+            return _run_pinned(spec, board, node, result, lock.fd, slots)
+        finally:
+            slots.close()
+
+
+def _run_pinned(
+    spec: dict[str, Any],
+    board: Any,
+    node: dict[str, str],
+    result: dict[str, Any],
+    lock_fd: int,
+    slots: CpuSlots,
+) -> dict[str, Any]:
+    """run_child's work once the run's lock and its cores are held."""
     import ray
 
-    node = describe_node(_node_id(), spec["node_names"])
     cwd = spec["cwd"]
-    run_dir = pathlib.Path(cwd) / spec["run_dir"]
-    result: dict[str, Any] = {"busy": False, "started": False, "node": node, "machine": None}
-    lock = RunLock(run_dir)
-    if not lock.acquired:
-        lock.__exit__()
-        return {**result, "busy": True, "returncode": 1, "seconds": 0.0}
-    slots = CpuSlots(spec["cpus"])
-    try:
-        env = child_env(pathlib.Path(cwd) / spec["sweep_dir"], os.environ)
-        env.update(spec["env"])
-        # Ray sets OMP_NUM_THREADS to the task's CPUs; XLA sizes its pools by the
-        # affinity set below, which is what makes the thread count N.
-        command = [sys.executable, *spec["command"][1:]]
-        where = f"node {node_label(node)}, cores {','.join(map(str, slots.cores))}"
-        watching = threading.Event()
+    env = child_env(pathlib.Path(cwd) / spec["sweep_dir"], os.environ)
+    env.update(spec["env"])
+    # Ray sets OMP_NUM_THREADS to the task's CPUs; XLA sizes its pools by the
+    # affinity set below, which is what makes the thread count N.
+    command = [sys.executable, *spec["command"][1:]]
+    where = f"node {node_label(node)}, cores {','.join(map(str, slots.cores))}"
+    watching = threading.Event()
 
-        def start(popen):
-            try:
-                stopping = ray.get(board.requests.remote(), timeout=30) > 0
-            except Exception:  # No board to ask: the driver is gone or unreachable.
-                stopping = False
-            return None if stopping else popen()
-
-        def watch(proc: subprocess.Popen) -> None:
-            seen = 0
-            while not watching.wait(0.5):
-                try:
-                    requests = ray.get(board.requests.remote(), timeout=10)
-                except Exception:  # The driver is gone: Ray ends this task soon.
-                    continue
-                for _ in range(requests - seen):
-                    try:
-                        proc.send_signal(signal.SIGTERM)
-                    except ProcessLookupError:
-                        return
-                seen = max(seen, requests)
-
-        def on_start(proc: subprocess.Popen) -> None:
-            result["started"] = True
-            threading.Thread(target=watch, args=(proc,), daemon=True).start()
-
+    def start(popen):
         try:
-            returncode, seconds = run_logged(
-                command,
-                pathlib.Path(cwd) / spec["log"],
-                env=env,
-                where=where,
-                cwd=cwd,
-                pass_fds=(lock.fd, *slots.fds),
-                # In the node's session, so that the node's processes lost together
-                # take the trainer with them.
-                new_session=False,
-                preexec_fn=_die_with_parent_fn(slots.cores),
-                start=start,
-                on_start=on_start,
-            )
-        finally:
-            watching.set()
-        if returncode != 0 and result["started"]:
-            result["machine"] = _machine_record(env, cwd, slots.cores)
-        return {**result, "returncode": returncode, "seconds": seconds}
+            stopping = ray.get(board.requests.remote(), timeout=30) > 0
+        except Exception:  # No board to ask: the driver is gone or unreachable.
+            stopping = False
+        return None if stopping else popen()
+
+    def watch(proc: subprocess.Popen) -> None:
+        seen = 0
+        while not watching.wait(0.5):
+            try:
+                requests = ray.get(board.requests.remote(), timeout=10)
+            except Exception:  # The driver is gone: Ray ends this task soon.
+                continue
+            for _ in range(requests - seen):
+                try:
+                    proc.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    return
+            seen = max(seen, requests)
+
+    def on_start(proc: subprocess.Popen) -> None:
+        result["started"] = True
+        threading.Thread(target=watch, args=(proc,), daemon=True).start()
+
+    try:
+        returncode, seconds = run_logged(
+            command,
+            pathlib.Path(cwd) / spec["log"],
+            env=env,
+            where=where,
+            cwd=cwd,
+            pass_fds=(lock_fd, *slots.fds),
+            # In the node's session, so that the node's processes lost together
+            # take the trainer with them.
+            new_session=False,
+            preexec_fn=_die_with_parent_fn(slots.cores),
+            start=start,
+            on_start=on_start,
+        )
     finally:
-        slots.close()
-        lock.__exit__()
+        watching.set()
+    if returncode != 0 and result["started"]:
+        result["machine"] = _machine_record(env, cwd, slots.cores)
+    return {**result, "returncode": returncode, "seconds": seconds}

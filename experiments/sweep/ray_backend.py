@@ -22,7 +22,9 @@ import os
 import pathlib
 import secrets
 import shutil
+import socket
 import struct
+import sys
 import tempfile
 import threading
 from collections.abc import Callable
@@ -76,14 +78,12 @@ def enter_private_network() -> bool:
     whatever --node-ip-address says). Needs CAP_SYS_ADMIN (root); False where refused.
     Call it before any thread starts: namespaces belong to the calling thread."""
     libc_name = ctypes.util.find_library("c")
-    if not libc_name or not hasattr(os, "sched_getaffinity"):
+    if not libc_name or not sys.platform.startswith("linux"):
         return False
     libc = ctypes.CDLL(libc_name, use_errno=True)
     if libc.unshare(_CLONE_NEWNET) != 0:
         return False
-    import socket as sock
-
-    with sock.socket(sock.AF_INET, sock.SOCK_DGRAM) as s:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         request = struct.pack("16sH14x", b"lo", 0)
         flags = struct.unpack("16sH14x", fcntl.ioctl(s.fileno(), _SIOCGIFFLAGS, request))[1]
         fcntl.ioctl(s.fileno(), _SIOCSIFFLAGS, struct.pack("16sH14x", b"lo", flags | _IFF_UP))
