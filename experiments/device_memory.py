@@ -45,9 +45,11 @@ PAPER_SCENES = {
     "llff": ("fern", 17, 3024, 4032),
     "deepvoxels": ("greek", 479, 512, 512),
 }
-# The memory of the commonest data-centre and desktop GPUs; the test keeps every
-# paper preset's step within it.
+# The memory of the commonest data-centre and desktop GPUs, and the part of it jax
+# takes for its pool at start (XLA_PYTHON_CLIENT_MEM_FRACTION's default, 75%); the test
+# keeps every paper preset's step within that part.
 COMMON_GPU_BYTES = 16 * 10**9
+JAX_POOL_FRACTION = 0.75
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Each paper preset's train step fits a common GPU's memory, as XLA assigns it."""
+"""Each paper preset's train step fits a 16 GB GPU's memory, as XLA assigns it."""
 
 import dataclasses
 
@@ -16,9 +16,10 @@ def test_paper_preset_step_fits_a_16_gb_gpu(preset):
     memory = device_memory.train_step_memory(config, views * height * width)
     # The ray store alone is 12 floats a ray, and it is one of the arguments.
     assert memory.arguments >= views * height * width * 12 * 4
-    assert memory.peak <= device_memory.COMMON_GPU_BYTES, (
+    usable = device_memory.COMMON_GPU_BYTES * device_memory.JAX_POOL_FRACTION
+    assert memory.peak <= usable, (
         f"{preset}'s train step needs {memory.peak / 1e9:.1f} GB on its paper scene, over "
-        f"{device_memory.COMMON_GPU_BYTES / 1e9:.0f} GB: set --group_rays in "
+        f"the {usable / 1e9:.0f} GB jax takes of a 16 GB GPU: set --group_rays in "
         f"experiments/{preset}.flags (docs/performance.md, device memory)"
     )
 
