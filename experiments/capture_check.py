@@ -41,24 +41,27 @@ PRESET = pathlib.Path(__file__).with_name("capture_poses.flags")
 SCENES = ("captured", "true", "swapped")
 
 
-def orbit_poses() -> list[np.ndarray]:
-    """32 [4, 4] cameras around the scene, their elevation wavering between 15 and 35°
-    (a capture's cameras are never on one circle)."""
-    return [builtin.orbit_pose(2 * np.pi * k / 32, np.deg2rad(25 + 10 * np.sin(3 * k)))
-            for k in range(32)]  # fmt: skip
+def orbit_poses(count: int = 32) -> list[np.ndarray]:
+    """count [4, 4] cameras around the scene, their elevation wavering between 15 and
+    35° (a capture's cameras are never on one circle)."""
+    return [builtin.orbit_pose(2 * np.pi * k / count, np.deg2rad(25 + 10 * np.sin(3 * k)))
+            for k in range(count)]  # fmt: skip
 
 
-def write_photos(folder: pathlib.Path, poses: list[np.ndarray]) -> list[str]:
-    """The textured scene from each camera on a grey backdrop, as 8-bit PNGs."""
+def write_photos(
+    folder: pathlib.Path, poses: list[np.ndarray], size: int = SIZE, backdrop: float = 0.5
+) -> list[str]:
+    """The textured scene from each camera on a uniform backdrop (grey by default, 1.0
+    white), as size x size 8-bit PNGs."""
     folder.mkdir(parents=True, exist_ok=True)
-    focal = builtin.focal_from_image_size(SIZE)
+    focal = builtin.focal_from_image_size(size)
     names = []
     for k, pose in enumerate(poses):
         names.append(f"view_{k:03d}.png")
         if (folder / names[-1]).is_file():
             continue
-        rgba = ray_tracer.render_scene_image(pose, SIZE, SIZE, focal, supersample=1, textured=True)
-        rgb = rgba[..., :3] * rgba[..., 3:] + 0.5 * (1.0 - rgba[..., 3:])
+        rgba = ray_tracer.render_scene_image(pose, size, size, focal, supersample=1, textured=True)
+        rgb = rgba[..., :3] * rgba[..., 3:] + backdrop * (1.0 - rgba[..., 3:])
         iio.imwrite(folder / names[-1], np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8))
     return names
 

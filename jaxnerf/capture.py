@@ -32,7 +32,7 @@ from absl import app, flags
 from jaxnerf.errors import ConfigError, DataError, run_main
 from jaxnerf.scenes import capture_layouts, sfm
 from jaxnerf.scenes.capture_report import REPORT, report_lines
-from jaxnerf.scenes.reading import IMAGE_SUFFIXES, list_images
+from jaxnerf.scenes.reading import IMAGE_SUFFIXES, list_files, list_images
 
 COLMAP_FOLDER = "colmap"
 FRAMES_FOLDER = "frames"
@@ -116,10 +116,23 @@ def extract_frames(video: pathlib.Path, count: int, folder: pathlib.Path, log=pr
     return names
 
 
+# Phone and camera formats a capture meets that imageio reads without extra plugins
+# only in part or not at all: refused with how to convert them.
+UNREAD_PHOTO_SUFFIXES = (".heic", ".heif", ".dng", ".cr2", ".nef", ".arw")
+
+
 def _image_names(folder: pathlib.Path) -> list[str]:
     if not folder.is_dir():
         raise DataError(f"--images={folder}: no such folder.")
     names = [p.name for p in list_images(folder)]
+    unreadable = list_files(folder, UNREAD_PHOTO_SUFFIXES)
+    if unreadable:
+        raise DataError(
+            f"{folder} holds {len(unreadable)} photos this cannot read ({unreadable[0].name}, "
+            f"...); convert them to JPEG first, e.g. `heif-convert` (Debian's "
+            f"libheif-examples) or ImageMagick's `mogrify -format jpg *.HEIC`, or set an "
+            f"iPhone's camera to 'Most Compatible', and give that folder."
+        )
     if len(names) < sfm.MIN_IMAGES:
         raise DataError(
             f"{folder} holds {len(names)} images ({', '.join(IMAGE_SUFFIXES)}); structure from "

@@ -281,6 +281,13 @@ def test_bad_inputs_are_one_message_naming_what_to_do(tmp_path):
     assert (busy / "thesis.tex").read_text() == "keep me"
     result = _run(f"--out={tmp_path / 'o3'}", cwd=tmp_path)
     assert result.returncode == 2 and "--images=FOLDER or --video=FILE" in result.stderr
+    iphone = tmp_path / "iphone"
+    iphone.mkdir()
+    for k in range(4):
+        (iphone / f"IMG_{k:04d}.HEIC").write_bytes(b"\0\0\0\x18ftypheic")
+    result = _run(f"--images={iphone}", f"--out={tmp_path / 'o4'}", cwd=tmp_path)
+    assert result.returncode == 2 and "holds 4 photos this cannot read" in result.stderr
+    assert "convert them to JPEG" in result.stderr and "Traceback" not in result.stderr
 
 
 @pytest.mark.slow
