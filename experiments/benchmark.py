@@ -73,6 +73,7 @@ from jaxnerf import config as config_lib
 from jaxnerf import devices
 from jaxnerf.errors import run_main
 from jaxnerf.nerf import model, rays, reference
+from jaxnerf.nerf.samplers import hierarchical, sampler_for
 from jaxnerf.runs import run_folder
 from jaxnerf.training import train_step
 
@@ -147,7 +148,7 @@ def time_train_step(config: config_lib.Config, steps: int) -> dict:
         "seconds_per_step": seconds,
         "paired_fraction_of_peak": timed["paired_fraction"],
         "rays_per_sec": config.batch_size / seconds,
-        "rays_per_group": model.group_size(config.batch_size, config),
+        "rays_per_group": sampler_for(config).group_size(config.batch_size, config),
         "gflop_per_step": flops / 1e9,
         "gflops": flops / seconds / 1e9,
         "temp_bytes": getattr(memory, "temp_size_in_bytes", None),
@@ -158,7 +159,7 @@ def time_plain_step(config: config_lib.Config, steps: int) -> dict:
     """The plain NeRF step of jaxnerf/nerf/reference.py (a straightforward jit), same batch."""
     batch = synthetic_rays(config.batch_size)
     pixels = jnp.asarray(np.random.default_rng(2).random((config.batch_size, 3)), jnp.float32)
-    noise = model.draw_noise(jax.random.key(0), config.batch_size, config)
+    noise = hierarchical.draw_noise(jax.random.key(0), config.batch_size, config)
     state = train_step.init_state(config)
     step = jax.jit(reference.train_step, static_argnames="config")
     compiled = step.lower(state, batch, pixels, noise, config).compile()
@@ -175,25 +176,23 @@ def _image_rays(size: int) -> rays.Rays:
 def time_render(config: config_lib.Config, size: int, repeats: int) -> dict:
     """Rendering an image with the chunk chosen from free memory, as eval does (the
     occupancy sampler through its initial grid, every cell occupied: an upper bound)."""
-    state = train_step.init_state(config)
-    params, grid = state.params, state.grid
-    occupied = None if grid is None else grid.occupied
+    trained = train_step.init_state(config).model
     image_rays = _image_rays(size)
     chunk = model.auto_chunk(size * size, config)
     flat = jax.tree.map(lambda x: x.reshape(-1, 3), image_rays)
     # FLOPs are linear in the rays: XLA's count for 1024 rays rendered without groups.
     probe = jax.tree.map(lambda x: x[:1024], flat)
     probe_flops = xla_flops(
-        model.render_chunk.lower(params, probe, _ungrouped(config, 1024), None, occupied).compile()
+        model.render_chunk.lower(trained, probe, _ungrouped(config, 1024), None).compile()
     )
     flops = probe_flops * size * size / 1024
     start = time.perf_counter()
     jax.block_until_ready(
-        model.render_chunk(params, jax.tree.map(lambda x: x[:chunk], flat), config, None, occupied)
+        model.render_chunk(trained, jax.tree.map(lambda x: x[:chunk], flat), config, None)
     )
     compile_seconds = time.perf_counter() - start  # Compiling and one chunk.
     timed = timed_with_peak(
-        lambda: model.render_image(params, image_rays, config, chunk, None, grid),
+        lambda: model.render_image(trained, image_rays, config, chunk, None),
         repeats,
         flops,
         jnp.float32,

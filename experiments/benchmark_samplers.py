@@ -16,18 +16,10 @@ from experiments.benchmark_timing import (
 from jaxnerf import config as config_lib
 from jaxnerf import devices
 from jaxnerf.nerf import model
+from jaxnerf.nerf.samplers import sampler_for
 from jaxnerf.runs import run_folder
 from jaxnerf.scenes import datasets
 from jaxnerf.training import ray_store, train_step
-
-
-def hierarchical_evals_per_ray(config: config_lib.Config) -> int:
-    """Network evaluations per ray of the hierarchical sampler: the coarse network at
-    its samples, then (with a fine pass) the fine network at the coarse and the fine
-    samples merged (sampling.fine_samples)."""
-    if config.num_fine_samples == 0:
-        return config.num_coarse_samples
-    return 2 * config.num_coarse_samples + config.num_fine_samples
 
 
 def time_run_render(config: config_lib.Config, state: train_step.TrainState, repeats: int) -> dict:
@@ -38,7 +30,7 @@ def time_run_render(config: config_lib.Config, state: train_step.TrainState, rep
     view = datasets.camera_rays(height, width, split.focal, split.camera_to_worlds[0], config)
 
     def render() -> dict:
-        return model.render_image(state.params, view, config, 0, None, state.grid)
+        return model.render_image(state.model, view, config, 0, None)
 
     start = time.perf_counter()
     out = render()  # render_image returns numpy arrays: the work is done.
@@ -58,12 +50,9 @@ def time_run_render(config: config_lib.Config, state: train_step.TrainState, rep
         "rays_per_sec": height * width / seconds,
         "mean_acc": float(np.mean(out["acc"])),
     }
-    if "samples" in out:
-        result["evals_per_ray"] = float(np.mean(out["samples"]))
-        result["rays_empty"] = float(np.mean(out["samples"] == 0))
-    else:
-        result["evals_per_ray"] = float(hierarchical_evals_per_ray(config))
-        result["rays_empty"] = 0.0
+    evaluations = sampler_for(config).evaluations_per_ray(out, config)
+    result["evals_per_ray"] = float(np.mean(evaluations))
+    result["rays_empty"] = float(np.mean(evaluations == 0))
     return result
 
 
@@ -98,15 +87,18 @@ def time_run_train_step(
         "batch_size": config.batch_size,
         "psnr": float(np.mean([s["psnr"] for s in history])),
     }
-    if config.sampler == "occupancy":
-        for name in ("samples_per_ray", "rays_empty", "rays_fit", "grid_occupied"):
+    sampler = sampler_for(config)
+    result["evals_per_ray"] = float(
+        np.mean([sampler.step_evaluations_per_ray(s, config) for s in history])
+    )
+    # Every ray of a sampler without a budget fits, and none is empty.
+    for name, everywhere in (("rays_empty", 0.0), ("rays_fit", 1.0), ("grid_occupied", None)):
+        if name in history[0]:
             result[name] = float(np.mean([s[name] for s in history]))
-        result["evals_per_ray"] = result.pop("samples_per_ray")
-        result["budget_per_ray"] = config.samples_per_ray
-    else:
-        result["evals_per_ray"] = float(hierarchical_evals_per_ray(config))
-        result["rays_empty"] = 0.0
-        result["rays_fit"] = 1.0
+        elif everywhere is not None:
+            result[name] = everywhere
+    if sampler.grouping_changes_training:  # A budget of samples per ray.
+        result["budget_per_ray"] = sampler.samples_per_ray(config)
     return result, state
 
 
@@ -119,7 +111,7 @@ def compare_run(
     """
     config, state = run_folder.restore_run(train_dir)
     sampler = config.sampler
-    if compaction and sampler == "occupancy":
+    if compaction and compaction in sampler_for(config).compactions:
         config = dataclasses.replace(config, compaction=compaction)
         sampler = f"occupancy ({compaction})"
     entry = {"train_dir": train_dir, "sampler": sampler, "step": int(state.step)}
@@ -141,7 +133,7 @@ def sampler_line(entry: dict) -> str:
         f"{train['evals_per_ray']:.1f} evals/ray, {_percent(train['rays_empty'])} of rays "
         f"with no sample"
     )
-    if entry["sampler"] == "occupancy":
+    if "budget_per_ray" in train:
         line += (
             f", {_percent(train['rays_fit'])} fit (budget {train['budget_per_ray']}/ray, "
             f"{_percent(train['grid_occupied'])} of the grid occupied)"
@@ -206,7 +198,7 @@ def compare_samplers(
     entries = []
     for train_dir in train_dirs:
         config = config_lib.Config.load(pathlib.Path(train_dir) / "config.json")
-        chosen = compactions if config.sampler == "occupancy" else []
+        chosen = compactions if sampler_for(config).compactions else []
         for compaction in chosen or [None]:
             entries.append(compare_run(train_dir, steps, render_repeats, compaction))
             print(sampler_line(entries[-1]), flush=True)

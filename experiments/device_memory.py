@@ -4,8 +4,8 @@
         [--render_chunk=4096] [--out=docs/device_memory.json]
 
 For each preset: its train step compiled as a GPU runs it (in the preset's groups of
---group_rays, or the whole batch in one group where that is 0, as model.group_size
-does off a CPU) against the training rays of the paper's
+--group_rays, or the whole batch in one group where that is 0, as the samplers'
+group_size does off a CPU) against the training rays of the paper's
 scene held on the device, and one render chunk compiled the same way. Both are
 lowered from shapes alone (nothing of the size of a scene is allocated) and compiled
 by this machine's XLA; memory_analysis() gives the buffers it assigns: the step's
@@ -29,6 +29,7 @@ from jaxnerf import config as config_lib
 from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.nerf import model
 from jaxnerf.nerf.rays import Rays
+from jaxnerf.nerf.samplers import sampler_for
 from jaxnerf.training import train_step
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parent
@@ -104,11 +105,8 @@ def train_step_memory(config: config_lib.Config, num_rays: int) -> ProgramMemory
 def render_chunk_memory(config: config_lib.Config, chunk: int) -> ProgramMemory:
     """One render chunk of `chunk` rays, in the preset's groups, as a GPU renders it."""
     render_config = config.for_rendering()
-    state = train_step.state_shapes(config)
-    occupied = None if state.grid is None else state.grid.occupied
-    lowered = jax.jit(model.render_chunk, static_argnames=("config", "mesh")).lower(
-        state.params, _ray_shapes(chunk), render_config, None, occupied
-    )
+    trained = train_step.state_shapes(config).model
+    lowered = model.render_chunk.lower(trained, _ray_shapes(chunk), render_config, None)
     return _memory(lowered.compile())
 
 
@@ -128,7 +126,7 @@ def preset_memory(name: str, render_chunk: int) -> dict:
     return {
         "preset": name,
         "batch_size": config.batch_size,
-        "samples_per_ray": model.samples_per_ray(config),
+        "samples_per_ray": sampler_for(config).samples_per_ray(config),
         "scene": f"{scene}: {images} views at {width}x{height}",
         "train_rays": num_rays,
         "step": dataclasses.asdict(step) | {"peak": step.peak},
@@ -170,7 +168,9 @@ def main(argv: list[str]) -> None:
     records = []
     for name in FLAGS.presets:
         if not (EXPERIMENTS / f"{name}.flags").is_file():
-            raise ConfigError(f"--presets: no preset experiments/{name}.flags; the presets are {PAPER_PRESETS}.")
+            raise ConfigError(
+                f"--presets: no preset experiments/{name}.flags; the presets are {PAPER_PRESETS}."
+            )
         records.append(preset_memory(name, FLAGS.render_chunk))
         print(f"[memory] {name}: step peak {_gib(records[-1]['step']['peak'])} GiB", flush=True)
     print(table(records))
@@ -178,7 +178,8 @@ def main(argv: list[str]) -> None:
         record = {
             "jax": jax.__version__,
             "backend": jax.default_backend(),
-            "how": "jax.jit(...).lower(shapes).compile().memory_analysis(); the preset's groups, the whole batch where --group_rays is 0",
+            "how": "jax.jit(...).lower(shapes).compile().memory_analysis(); the preset's "
+            "groups, the whole batch where --group_rays is 0",
             "presets": records,
         }
         pathlib.Path(FLAGS.out).write_text(json.dumps(record, indent=2) + "\n")

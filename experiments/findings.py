@@ -36,17 +36,8 @@ from absl import app, flags
 
 from experiments import run_folders, seed_noise
 from jaxnerf.errors import ConfigError, run_main
+from jaxnerf.nerf.samplers import sampler_named
 
-_SAMPLE_FIELDS = {
-    "occupancy": {
-        "march_steps",
-        "samples_per_ray",
-        "max_samples_per_ray",
-        "render_max_samples_per_ray",
-        "train_piece_samples",
-    },
-    "hierarchical": {"num_coarse_samples", "num_fine_samples"},
-}
 _TIMED_ROWS = {"complete": "complete model", "no_pe": "no positional encoding"}
 
 
@@ -157,8 +148,8 @@ def axes(runs: Sequence[Run]) -> dict[str, list[Point]]:
     complete = _complete(runs)
     reference_setting = complete[0].setting
     reference = seed_noise.spread([r.psnr for r in complete])
-    sampler = reference_setting["sampler"]
-    sample_fields = _SAMPLE_FIELDS.get(sampler, set())
+    sampler = sampler_named(reference_setting["sampler"])
+    sample_fields = sampler.budget_fields
     out: dict[str, list[Point]] = {"L": [], "samples": []}
     for group in _groups(runs).values():
         changed = _changed(group[0].setting, reference_setting)
@@ -167,14 +158,10 @@ def axes(runs: Sequence[Run]) -> dict[str, list[Point]]:
             x = group[0].setting["num_freqs_xyz"]
             out["L"].append(_point(x, f"L={x}", group, None if is_complete else reference))
         if is_complete or (changed and changed <= sample_fields):
-            s = group[0].setting
-            if sampler == "occupancy":
-                measured = [r.samples_per_ray for r in group if r.samples_per_ray is not None]
-                x = statistics.fmean(measured) if measured else float(s["samples_per_ray"])
-                name = f"{s['march_steps']} steps, budget {s['samples_per_ray']}/ray"
-            else:
-                x = s["num_coarse_samples"] + s["num_fine_samples"]
-                name = f"{s['num_coarse_samples']} + {s['num_fine_samples']}"
+            measured = [r.samples_per_ray for r in group if r.samples_per_ray is not None]
+            x, name = sampler.budget_point(
+                group[0].setting, statistics.fmean(measured) if measured else None
+            )
             out["samples"].append(_point(x, name, group, None if is_complete else reference))
     return {name: sorted(points, key=lambda p: p.x) for name, points in out.items()}
 

@@ -13,6 +13,7 @@ from typing import Any
 from experiments import run_folders
 from experiments.paper_figures import _SCENE_ALIASES, ABLATION_ROWS, SCENES, Figures
 from jaxnerf.errors import ConfigError
+from jaxnerf.nerf.samplers import sampler_named
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,7 +42,7 @@ def ablation_row(config: dict[str, Any]) -> str | None:
     c = {**run_folders.config_defaults(), **config}
     # The paper's rows are of its sampler and its encodings (a hash-encoded run is none).
     encodings = (c["encoding"], c["viewdir_encoding"])
-    if c["sampler"] != "hierarchical" or encodings != ("positional", "positional"):
+    if not sampler_named(c["sampler"]).in_the_paper or encodings != ("positional", "positional"):
         return None
     pe, vd, h = c["num_freqs_xyz"] > 0, c["use_viewdirs"], c["num_fine_samples"] > 0
     images, freqs = c.get("num_train_images", 0), c["num_freqs_xyz"]

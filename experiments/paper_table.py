@@ -61,6 +61,7 @@ from experiments.paper_figures import (
 )
 from experiments.paper_runs import RunRecord, find_runs, mean_over_scenes, scene_cells
 from jaxnerf.errors import ConfigError, run_main
+from jaxnerf.nerf.samplers import sampler_named
 
 _METRIC_NAMES = {"psnr": "PSNR↑", "ssim": "SSIM↑", "lpips": "LPIPS↓"}
 
@@ -247,11 +248,7 @@ def _describe(r: RunRecord) -> list[str]:
             f"2^{c['hash_log2_table_size']} rows, {c['hash_coarsest_resolution']}-"
             f"{c['hash_finest_resolution']} cells"
         )
-    samples = (
-        f"{c['march_steps']} steps, {c['samples_per_ray']}/ray"
-        if c["sampler"] == "occupancy"
-        else f"{c['num_coarse_samples']}+{c['num_fine_samples']}"
-    )
+    samples = sampler_named(c["sampler"]).budget_text(c)
     metrics = (
         ["-", "-", "-"]
         if r.metrics is None

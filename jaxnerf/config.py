@@ -28,6 +28,12 @@ VIEWDIR_ENCODINGS = ("positional", "spherical_harmonics")
 RESUME_RULES = ("refused", "safe")
 
 
+# The samplers --sampler names (jaxnerf/nerf/samplers/ holds them: a layout test keeps
+# the two lists the same), and those that train on random backgrounds.
+SAMPLER_NAMES = ("hierarchical", "occupancy")
+RANDOM_BACKGROUND_SAMPLERS = ("occupancy",)
+
+
 def _field(
     default: Any,
     help_text: str,
@@ -626,16 +632,18 @@ class Config:
             )
 
     def _validate_occupancy(self) -> None:
-        if self.sampler not in ("hierarchical", "occupancy"):
-            raise ConfigError(
-                f"--sampler must be 'hierarchical' or 'occupancy', got {self.sampler!r}."
-            )
+        if self.sampler not in SAMPLER_NAMES:
+            names = ", ".join(repr(n) for n in SAMPLER_NAMES)
+            raise ConfigError(f"--sampler must be one of {names}, got {self.sampler!r}.")
         if self.compaction not in ("packed", "per_ray"):
             raise ConfigError(
                 f"--compaction must be 'packed' or 'per_ray', got {self.compaction!r}."
             )
-        if self.random_background and self.sampler != "occupancy":
-            raise ConfigError("--random_background needs --sampler=occupancy.")
+        if self.random_background and self.sampler not in RANDOM_BACKGROUND_SAMPLERS:
+            raise ConfigError(
+                f"--random_background needs a sampler that composites on it: "
+                f"{', '.join(RANDOM_BACKGROUND_SAMPLERS)}."
+            )
         if not 0 <= self.grid_decay <= 1:
             raise ConfigError(f"--grid_decay must be in [0, 1], got {self.grid_decay}.")
         if not 0 < self.grid_threshold < 1:

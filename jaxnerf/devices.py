@@ -123,6 +123,22 @@ def processes(mesh: Mesh) -> tuple[int, int]:
 BFLOAT16_CPU_FLAGS = ("avx512_bf16", "amx_bf16", "bf16")
 
 
+def free_memory_bytes(device: jax.Device | None = None) -> int:
+    """Memory free for new buffers: the accelerator's own, or the host's on a CPU."""
+    device = device or jax.devices()[0]
+    stats = device.memory_stats() if device.platform != "cpu" else None
+    if stats and "bytes_limit" in stats:
+        return int(stats["bytes_limit"] - stats.get("bytes_in_use", 0))
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 4 << 30  # No way to ask: assume a modest machine.
+
+
 def _cpuinfo_fields(cpuinfo: str) -> list[tuple[str, str]]:
     """/proc/cpuinfo's text as (name, value) pairs, one per 'name : value' line."""
     pairs = []

@@ -23,7 +23,8 @@ from absl import app, flags
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.export import surfaces
-from jaxnerf.nerf import model
+from jaxnerf.nerf import field_queries
+from jaxnerf.nerf.networks import Params
 from jaxnerf.runs.run_folder import define_run_flags, quiet_library_logs, restore_run
 
 # The NeRF paper's own mesh notebook (bmild/nerf, extract_mesh.ipynb) cuts the fine
@@ -32,7 +33,7 @@ from jaxnerf.runs.run_folder import define_run_flags, quiet_library_logs, restor
 DEFAULT_THRESHOLD = 50.0
 
 
-def surface_network(params: model.Params) -> model.Params:
+def surface_network(params: Params) -> Params:
     """The network whose field is the scene's: fine, else coarse, else the occupancy
     sampler's one."""
     for name in ("fine", "coarse", "field"):
@@ -58,7 +59,7 @@ def parse_box(text: str, config: Config) -> surfaces.Bounds:
 
 def export_mesh(
     config: Config,
-    params: model.Params,
+    params: Params,
     out: pathlib.Path,
     bounds: surfaces.Bounds,
     resolution: int,
@@ -70,7 +71,7 @@ def export_mesh(
     """Grid, marching cubes, colours and files of one run's network; prints progress."""
     network = surface_network(params)
     compile_config = config.for_rendering()
-    density_at = jax.jit(model.density_at, static_argnames=("config",))
+    density_at = jax.jit(field_queries.density_at, static_argnames=("config",))
     density_fn = functools.partial(density_at, network, config=compile_config)
     start = time.perf_counter()
 
@@ -91,7 +92,7 @@ def export_mesh(
     rgb = None
     if colors and len(mesh.vertices):
         rgb = surfaces.vertex_colors(
-            lambda p, d: model.color_at(network, p, d, compile_config), mesh
+            lambda p, d: field_queries.color_at(network, p, d, compile_config), mesh
         )
     out.parent.mkdir(parents=True, exist_ok=True)
     surfaces.write_ply(out, mesh.vertices, mesh.faces, rgb)

@@ -43,20 +43,18 @@ def path_poses(
 
 def render_path(
     config: Config,
-    params: model.Params,
+    trained: model.TrainedModel,
     step: int,
     num_frames: int,
     fps: int = 30,
     chunk: int | None = None,
     out_root: str | pathlib.Path | None = None,
     downscale: int = 1,
-    grid=None,
 ) -> pathlib.Path:
     """Renders the run's camera path; returns the folder with frames and videos.
 
     downscale: render frames this many times smaller than the training images
       (same field of view), for quick previews on a CPU.
-    grid: the run's occupancy grid (train state), for the occupancy sampler.
     """
     split = datasets.load_split(config, "train")
     name, poses = path_poses(config, split, num_frames)
@@ -69,11 +67,11 @@ def render_path(
     near, far = config.near, config.far
     videos = {"rgb": [], "depth": [], "acc": []}
     mesh = devices.device_mesh()  # Each frame's chunks are split over the devices.
-    params = devices.replicate(params, mesh)
+    trained = devices.replicate(trained, mesh)
     start = time.perf_counter()
     for i, pose in enumerate(poses):
         rays = datasets.camera_rays(height, width, focal, pose, config)
-        out = model.render_image(params, rays, config, chunk or config.chunk, mesh, grid)
+        out = model.render_image(trained, rays, config, chunk or config.chunk, mesh)
         depth = depth_colors(out["depth"], out["acc"], near, far)
         frames = {"rgb": out["rgb"], "depth": depth, "acc": out["acc"]}
         for key, frame in frames.items():
@@ -147,13 +145,12 @@ def main(argv: list[str]) -> None:
     config, state = restore_run_from_flags()
     render_path(
         config,
-        state.params,
+        state.model,
         int(state.step),
         FLAGS.num_frames,
         FLAGS.fps,
         FLAGS.chunk,
         downscale=FLAGS.downscale,
-        grid=state.grid,
     )
 
 

@@ -35,6 +35,7 @@ from jaxnerf import config as config_lib
 from jaxnerf import devices
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
+from jaxnerf.nerf.samplers import sampler_for
 from jaxnerf.runs import checkpoints, tensorboard_log, training_loop, validation_view
 from jaxnerf.runs.evaluation import evaluate_run
 from jaxnerf.runs.run_config import prepare_train_dir
@@ -136,7 +137,7 @@ def _train(config: Config, until_step: int | None, stop: StopRequest) -> train_s
         f"{split.height} ({layout.num_rays} rays) from {config.data_dir} on "
         f"{devices.describe(mesh)}, {config.batch_size // mesh.size} rays per device and step"
     )
-    if config.sampler == "occupancy":
+    if sampler_for(config).covers_grid_box:
         for warning in datasets.grid_box_warnings(split, config):
             print(f"Warning: {warning}")
     precision_warning = slow_mixed_precision_warning(config, mesh)

@@ -44,7 +44,7 @@ def load_viewer(train_dir: str, data_dir: str, host: str, port: int, chunk: int 
     config, state = restore_run(train_dir, data_dir)
     split = datasets.load_split(config, "train")
     live = live_view.Viewer(config, split, host, port, chunk=chunk)
-    live.set_model(int(state.step), state.params, state.grid)
+    live.set_model(int(state.step), state.model)
     return live
 
 

@@ -5,6 +5,8 @@ import pytest
 from jaxnerf import config as config_lib
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
+from jaxnerf.nerf import occupancy_grid as grid_lib
+from jaxnerf.nerf import samplers
 from tests.conftest import REPO_ROOT
 
 
@@ -76,7 +78,7 @@ def test_rendering_reads_none_of_the_train_step_only_fields(tiny_config, sampler
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxnerf.nerf import model, networks
+    from jaxnerf.nerf import model
     from jaxnerf.nerf.rays import Rays, unit_vectors
 
     base = dataclasses.replace(
@@ -96,16 +98,21 @@ def test_rendering_reads_none_of_the_train_step_only_fields(tiny_config, sampler
     unchanged = [f for f in config_lib._TRAIN_STEP_ONLY if getattr(changed, f) == getattr(base, f)]
     assert unchanged == []
     assert changed.for_rendering() == base.for_rendering()
-    params = networks.init_params(jax.random.key(0), base)
+    params = samplers.init_params(jax.random.key(0), base)
     rng = np.random.default_rng(0)
     directions = jnp.asarray(rng.normal(size=(16, 3)), jnp.float32)
     origins = -3.0 * unit_vectors(directions)
     rays = Rays(origins, directions, unit_vectors(directions))
-    occupied = jnp.ones((8, 8, 8), bool).at[:4].set(False) if sampler == "occupancy" else None
-    full = model.render_chunk(params, rays, changed.for_compile(), None, occupied)
-    normalized = model.render_chunk(params, rays, base.for_rendering(), None, occupied)
-    for a, b in zip(full, normalized, strict=True):
-        np.testing.assert_array_equal(a, b)
+    grid = None
+    if sampler == "occupancy":
+        occupied = jnp.ones((8, 8, 8), bool).at[:4].set(False)
+        grid = grid_lib.OccupancyGrid(jnp.zeros((8, 8, 8)), occupied)
+    trained = model.TrainedModel(params, grid)
+    full = model.render_chunk(trained, rays, changed.for_compile(), None)
+    normalized = model.render_chunk(trained, rays, base.for_rendering(), None)
+    assert full.keys() == normalized.keys()
+    for name in full:
+        np.testing.assert_array_equal(full[name], normalized[name])
 
 
 _RULES = ("resume", "compiled", "train_step_only", "compared_on_resume")

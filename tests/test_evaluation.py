@@ -27,8 +27,13 @@ PSNR_TOLERANCE_DB, SSIM_TOLERANCE = 0.05, 0.005
 
 def _ssim(a, b):
     return structural_similarity(
-        a, b, gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
-        data_range=1.0, channel_axis=-1,
+        a,
+        b,
+        gaussian_weights=True,
+        sigma=1.5,
+        use_sample_covariance=False,
+        data_range=1.0,
+        channel_axis=-1,
     )
 
 
@@ -55,7 +60,7 @@ def _check_against_pngs(eval_dir, truths):
 def test_blender_metrics_agree_with_the_written_pngs(tiny_run):
     cfg, state = tiny_run
     data_dir = pathlib.Path(cfg.data_dir)
-    evaluation.evaluate(cfg, state.params, 2, "test")
+    evaluation.evaluate(cfg, state.model, 2, "test")
     frames = json.loads((data_dir / "transforms_test.json").read_text())["frames"]
     truths = [_blender_truth(data_dir, frame["file_path"]) for frame in frames]
     _check_against_pngs(pathlib.Path(cfg.train_dir) / "eval_test_2", truths)
@@ -65,14 +70,29 @@ def test_blender_metrics_agree_with_the_written_pngs(tiny_run):
 def test_the_demo_command_trains_and_evaluates_at_the_end(tmp_path):
     """`python -m jaxnerf.train` without --data_dir: the built-in scene, the demo preset
     (shrunk here by flags), and the evaluation at its end (--eval_at_end)."""
-    tiny = ["--max_steps=2", "--batch_size=64", "--net_depth=2", "--net_width=16",
-            "--skip_layer=0", "--net_width_viewdirs=8", "--num_freqs_xyz=3", "--num_freqs_dir=2",
-            "--march_steps=64", "--grid_resolution=16", "--eval_max_images=1"]
-    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=REPO_ROOT,
-               JAXNERF_CACHE=str(tmp_path / "cache"))
+    tiny = [
+        "--max_steps=2",
+        "--batch_size=64",
+        "--net_depth=2",
+        "--net_width=16",
+        "--skip_layer=0",
+        "--net_width_viewdirs=8",
+        "--num_freqs_xyz=3",
+        "--num_freqs_dir=2",
+        "--march_steps=64",
+        "--grid_resolution=16",
+        "--eval_max_images=1",
+    ]
+    env = dict(
+        os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=REPO_ROOT, JAXNERF_CACHE=str(tmp_path / "cache")
+    )
     done = subprocess.run(
         [sys.executable, "-m", "jaxnerf.train", f"--train_dir={tmp_path / 'run'}", *tiny],
-        capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600,
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=600,
     )
     assert done.returncode == 0, done.stdout + done.stderr
     assert "No --data_dir: using the built-in scene" in done.stdout

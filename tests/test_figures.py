@@ -68,7 +68,7 @@ QUOTES = (
           lambda: f"{_json('lego_hash_test.json')['split_psnr']:.2f} dB",
           ("README.md", "docs/looking.md", "CHANGELOG.md")),
     Quote("the paper preset's train step at 1024 rays (benchmark_cpu.json)",
-          lambda: f"{_json('benchmark_cpu.json')['train']['blender_paper']['seconds_per_step']:.2f} s",
+          lambda: f"{_json('benchmark_cpu.json')['train']['blender_paper']['seconds_per_step']:.2f} s",  # noqa: E501
           ("docs/performance.md", "CHANGELOG.md")),
     Quote("the benchmark's bare render of a lego test view, hierarchical sampler",
           lambda: _sampler_render("hierarchical"),
@@ -78,7 +78,8 @@ QUOTES = (
           ("docs/performance.md", "README.md", "CHANGELOG.md")),
     Quote("blender_cpu_occupancy on lego, 3 seeds (findings_lego)",
           lambda: _mean_std(_findings_row("findings_lego", "L", 10)),
-          ("README.md", "docs/findings.md", "CHANGELOG.md", "experiments/blender_cpu_occupancy.flags")),
+          ("README.md", "docs/findings.md", "CHANGELOG.md",
+           "experiments/blender_cpu_occupancy.flags")),
     Quote("the demo preset, 3 seeds (findings_demo)",
           lambda: _mean_std(_findings_row("findings_demo", "L", 10)),
           ("README.md", "docs/findings.md", "experiments/demo.flags")),
@@ -109,7 +110,8 @@ def test_the_device_memory_record_is_of_todays_presets():
     for record in _json("device_memory.json")["presets"]:
         config = device_memory.preset_config(record["preset"])
         assert record["batch_size"] == config.batch_size, record["preset"]
-        assert record["samples_per_ray"] == device_memory.model.samples_per_ray(config)
+        sampler = device_memory.sampler_for(config)
+        assert record["samples_per_ray"] == sampler.samples_per_ray(config)
 
 
 def test_no_page_or_record_in_docs_holds_a_machines_absolute_path():

@@ -18,7 +18,7 @@ import pytest
 from jaxnerf import mesh as mesh_app
 from jaxnerf import train as train_lib
 from jaxnerf.export import surfaces
-from jaxnerf.nerf import hash_encoding, model, networks
+from jaxnerf.nerf import field_queries, hash_encoding, model, networks, samplers
 from jaxnerf.runs import checkpoints, evaluation, run_folder
 from jaxnerf.scenes import builtin, datasets
 from jaxnerf.training import train_step
@@ -196,7 +196,7 @@ def test_hash_runs_learn_checkpoint_and_resume_bit_for_bit(hash_config, straight
     assert int(resumed.step) == STEPS
     assert leaves_equal(resumed.params, straight.params)
     assert leaves_equal(resumed.opt_state, straight.opt_state)
-    assert leaves_equal(resumed.grid, straight.grid)
+    assert leaves_equal(resumed.sampler_state, straight.sampler_state)
 
     # The tables are parameters: trained, in the checkpoint and in its digest.
     network = next(iter(straight.params.values()))
@@ -219,9 +219,7 @@ def test_hash_runs_learn_checkpoint_and_resume_bit_for_bit(hash_config, straight
 
 
 @pytest.mark.slow
-def test_a_killed_hash_run_resumes_to_the_uninterrupted_result(
-    hash_config, straight_run, tmp_path
-):
+def test_a_killed_hash_run_resumes_to_the_uninterrupted_result(hash_config, straight_run, tmp_path):
     # A real SIGKILL of the training process between checkpoints (every 4 steps); the
     # rerun resumes from the newest one. Resuming reads the table and its own Adam
     # moments back from the checkpoint: the result is the uninterrupted run's.
@@ -264,7 +262,7 @@ def test_a_saved_hash_run_evaluates_and_exports_with_its_encoding(straight_run, 
     resolution = 12
     axes = np.meshgrid(*surfaces.grid_axes(config.grid_bounds, resolution), indexing="ij")
     points = jnp.asarray(np.stack(axes, -1).reshape(-1, 3), jnp.float32)
-    density = np.asarray(model.density_at(network, points, config.for_rendering()))
+    density = np.asarray(field_queries.density_at(network, points, config.for_rendering()))
     assert np.all(np.isfinite(density)) and density.max() > density.min()
     threshold = float(0.5 * (density.min() + density.max()))
     mesh = mesh_app.export_mesh(
@@ -273,7 +271,7 @@ def test_a_saved_hash_run_evaluates_and_exports_with_its_encoding(straight_run, 
     assert len(mesh.faces) > 0 and (tmp_path / "m.ply").stat().st_size > 0
     # Outside its box the field is empty.
     outside = jnp.asarray([[0.0, 0.0, 5.0], [-9.0, 0.0, 0.0]], jnp.float32)
-    np.testing.assert_array_equal(model.density_at(network, outside, config), 0.0)
+    np.testing.assert_array_equal(field_queries.density_at(network, outside, config), 0.0)
 
 
 @pytest.mark.slow
@@ -299,12 +297,12 @@ def test_two_devices_train_and_render_a_hash_run_like_one(hash_config, straight_
     close = np.isclose(out["params"], flat, rtol=1e-4, atol=2e-6)
     assert close.mean() > 0.99, np.flatnonzero(~close)
     np.testing.assert_allclose(out["params"], flat, rtol=0, atol=1e-3)
-    np.testing.assert_array_equal(out["occupied"], straight.grid.occupied)
+    np.testing.assert_array_equal(out["occupied"], straight.sampler_state.occupied)
     config = hash_config.for_compile()
     test = datasets.load_split(hash_config, "test")
     pose = test.camera_to_worlds[0]
     view = datasets.camera_rays(test.height, test.width, test.focal, pose, config)
-    image = model.render_image(straight.params, view, config, config.chunk, None, straight.grid)
+    image = model.render_image(straight.model, view, config, config.chunk, None)
     np.testing.assert_allclose(out["rgb"], image["rgb"], atol=1e-3)
 
 
@@ -345,7 +343,7 @@ def test_mixed_precision_keeps_the_encoding_in_float32(tiny_config):
     # bfloat16 matmuls in the MLPs only: the table, the encoding and the outputs stay
     # float32, and the field differs from float32's by bfloat16's rounding alone.
     cfg = dataclasses.replace(tiny_config, sampler="occupancy", **HASH_FLAGS)
-    params = networks.init_params(jax.random.key(0), cfg)["field"]
+    params = samplers.init_params(jax.random.key(0), cfg)["field"]
     # A table of features far from 0, as a trained one holds (it starts within 1e-4).
     params = dict(params, hash_table=params["hash_table"] * 1e3)
     rng = np.random.default_rng(3)

@@ -7,6 +7,8 @@ import ast
 import functools
 import pathlib
 
+from jaxnerf import config as config_lib
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
 # The command-line apps; the sweep package counts as one app.
 APPS = {
@@ -164,3 +166,45 @@ def test_the_architecture_page_names_every_module_of_the_package():
     modules = sorted(p.relative_to(REPO).as_posix() for p in (REPO / "jaxnerf").rglob("*.py"))
     unnamed = [m for m in modules if not m.endswith("__init__.py") and f"`{m}`" not in page]
     assert not unnamed, f"docs/architecture.md does not name {unnamed}"
+
+
+# The one module that maps a sampler's name to its implementation.
+SAMPLER_REGISTRY = "jaxnerf.nerf.samplers"
+
+
+def _sampler_name_tests(tree: ast.Module) -> list[int]:
+    """Lines comparing something named *sampler with a string, or a string naming a
+    sampler with anything (== != in, not in)."""
+    names = set(config_lib.SAMPLER_NAMES)
+    lines = []
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Compare):
+            continue
+        sides = [node.left, *node.comparators]
+        named = any(
+            (isinstance(s, ast.Attribute) and s.attr == "sampler")
+            or (isinstance(s, ast.Name) and s.id == "sampler")
+            or (isinstance(s, ast.Subscript) and isinstance(s.slice, ast.Constant)
+                and s.slice.value == "sampler")
+            for s in sides
+        )  # fmt: skip
+        literal = any(isinstance(s, ast.Constant) and s.value in names for s in sides)
+        if literal or (named and any(isinstance(s, ast.Constant | ast.Tuple) for s in sides)):
+            lines.append(node.lineno)
+    return lines
+
+
+def test_no_code_outside_the_registry_tests_which_sampler_a_config_names():
+    """What differs between samplers is asked of the sampler (jaxnerf/nerf/samplers/),
+    so that adding one is one module and its name."""
+    found = {m: lines for m, tree in _sources().items() if m != SAMPLER_REGISTRY
+             and (lines := _sampler_name_tests(tree))}  # fmt: skip
+    assert not found, f"sampler names tested outside {SAMPLER_REGISTRY}: {found}"
+
+
+def test_every_sampler_name_has_its_implementation():
+    from jaxnerf.nerf import samplers
+
+    assert tuple(samplers.SAMPLERS) == config_lib.SAMPLER_NAMES
+    for name, sampler in samplers.SAMPLERS.items():
+        assert sampler.name == name and set(sampler.sums) >= {"acc_min", "acc_max"}

@@ -163,7 +163,7 @@ def test_llff_trains_and_renders_a_spiral(fern_dir, tiny_config, tmp_path):
         train_dir=str(tmp_path),
     )
     state = train_lib.train(cfg)
-    out = render.render_path(cfg, state.params, 2, num_frames=2, downscale=3)
+    out = render.render_path(cfg, state.model, 2, num_frames=2, downscale=3)
     assert out.name == "render_spiral_2"
     assert (out / "rgb.gif").is_file() and (out / "depth_001.png").is_file()
     assert iio.imread(out / "rgb_000.png").shape[:2] == (378 // 3, 504 // 3)
@@ -171,7 +171,7 @@ def test_llff_trains_and_renders_a_spiral(fern_dir, tiny_config, tmp_path):
     # LLFF holds out every 8th image (--llff_hold=8), in file-name order: the first is
     # image000 (the hold-out order is tested on a generated scene in test_datasets.py;
     # one 504x378 view keeps this test short).
-    evaluation.evaluate(cfg, state.params, 2, "test", max_images=1)
+    evaluation.evaluate(cfg, state.model, 2, "test", max_images=1)
     files = sorted(p for p in (fern_dir / "images_8").iterdir() if p.suffix.lower() == ".png")
     truths = [iio.imread(p)[..., :3].astype(np.float64) / 255.0 for p in files[:1]]
     _check_against_pngs(tmp_path / "eval_test_2", truths)

@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 from jaxnerf import mesh as mesh_app
 from jaxnerf.errors import ConfigError
 from jaxnerf.export import surfaces
-from jaxnerf.nerf import encoding, model, networks
+from jaxnerf.nerf import encoding, field_queries, networks
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BOUNDS = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
@@ -193,7 +193,7 @@ def test_color_at_is_the_networks_colour_along_one_ray(tiny_run):
     params = state.params["fine"]
     points = jnp.linspace(-1.0, 1.0, 30)[:, None] * jnp.array([[0.3, 0.5, -0.2]])
     direction = jnp.array([0.6, 0.0, -0.8])
-    color_at = jax.jit(model.color_at, static_argnums=3)
+    color_at = jax.jit(field_queries.color_at, static_argnums=3)
     rgb = color_at(params, points, jnp.tile(direction, (30, 1)), cfg.for_compile())
     # The MLP's per-ray path: 30 samples of one ray, its direction encoded once.
     enc = encoding.positional_encoding(points, cfg.num_freqs_xyz, cfg.include_input)
@@ -207,7 +207,7 @@ def test_color_at_is_the_networks_colour_along_one_ray(tiny_run):
 @pytest.mark.slow
 def test_mesh_command_writes_a_ply_and_refuses_an_uncrossed_threshold(tiny_run, tmp_path):
     cfg, state = tiny_run
-    density = jax.jit(model.density_at, static_argnames="config")
+    density = jax.jit(field_queries.density_at, static_argnames="config")
     grid = surfaces.density_grid(
         lambda p: density(state.params["fine"], p, config=cfg.for_compile()),
         cfg.grid_bounds, 32,
@@ -220,8 +220,12 @@ def test_mesh_command_writes_a_ply_and_refuses_an_uncrossed_threshold(tiny_run, 
     command = [sys.executable, "-m", "jaxnerf.mesh", f"--train_dir={cfg.train_dir}",
                "--resolution=32", "--obj"]  # fmt: skip
     done = subprocess.run(
-        [*command, f"--threshold={threshold!r}"], capture_output=True, text=True, env=env,
-        cwd=tmp_path, timeout=300,
+        [*command, f"--threshold={threshold!r}"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=300,
     )
     assert done.returncode == 0, done.stderr
     out = os.path.join(cfg.train_dir, "mesh_2.ply")

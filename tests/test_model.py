@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from jaxnerf.config import Config
-from jaxnerf.nerf import encoding, model, networks, rays, reference
+from jaxnerf.nerf import encoding, model, networks, rays, reference, samplers
+from jaxnerf.nerf.samplers import hierarchical
 
 # Compiled as one program: op by op, the forward pass compiles dozens of tiny ones.
-render_rays = jax.jit(model.render_rays, static_argnames="config")
+render_rays = jax.jit(hierarchical.render_rays, static_argnames="config")
 
 
 def _random_rays(n, seed=0):
@@ -22,15 +23,15 @@ def _random_rays(n, seed=0):
 
 @pytest.mark.slow
 def test_chunked_render_equals_unchunked(tiny_config):
-    params = networks.init_params(jax.random.key(0), tiny_config)
+    params = samplers.init_params(jax.random.key(0), tiny_config)
     batch = _random_rays(250)  # Not a multiple of the chunk: the last is padded.
-    chunked = model.render_image(params, batch, tiny_config, chunk=96)
+    chunked = model.render_image(model.TrainedModel(params), batch, tiny_config, chunk=96)
     whole = render_rays(params, batch, tiny_config)[-1]
     np.testing.assert_allclose(chunked["rgb"], whole.rgb, atol=1e-6)
     np.testing.assert_allclose(chunked["depth"], whole.depth, atol=1e-5)
     np.testing.assert_allclose(chunked["acc"], whole.acc, atol=1e-6)
     image_rays = jax.tree.map(lambda x: x[:240].reshape(12, 20, 3), batch)
-    image = model.render_image(params, image_rays, tiny_config, chunk=64)
+    image = model.render_image(model.TrainedModel(params), image_rays, tiny_config, chunk=64)
     assert image["rgb"].shape == (12, 20, 3)
     np.testing.assert_allclose(image["rgb"].reshape(-1, 3), whole.rgb[:240], atol=1e-6)
 
@@ -38,7 +39,7 @@ def test_chunked_render_equals_unchunked(tiny_config):
 @pytest.mark.slow
 def test_mlp_matches_plain_reference(tiny_config):
     cfg = dataclasses.replace(tiny_config, net_depth=3, skip_layer=1)
-    params = networks.init_params(jax.random.key(1), cfg)["coarse"]
+    params = samplers.init_params(jax.random.key(1), cfg)["coarse"]
     rng = np.random.default_rng(0)
     points = rng.normal(size=(5, 7, 3)).astype(np.float32)
     dirs = rng.normal(size=(5, 3)).astype(np.float32)
@@ -55,10 +56,10 @@ def test_mlp_matches_plain_reference(tiny_config):
 
 def test_without_fine_network_or_viewdirs(tiny_config):
     cfg = dataclasses.replace(tiny_config, num_fine_samples=0, use_viewdirs=False)
-    params = networks.init_params(jax.random.key(0), cfg)
+    params = samplers.init_params(jax.random.key(0), cfg)
     assert set(params) == {"coarse"} and "feature" not in params["coarse"]
     results = render_rays(
-        params, _random_rays(4), cfg, model.draw_noise(jax.random.key(1), 4, cfg)
+        params, _random_rays(4), cfg, hierarchical.draw_noise(jax.random.key(1), 4, cfg)
     )
     assert len(results) == 1 and results[0].weights.shape == (4, cfg.num_coarse_samples)
 
@@ -66,7 +67,7 @@ def test_without_fine_network_or_viewdirs(tiny_config):
 def test_paper_network_shape():
     # 8 layers of 256 with the 63-wide input fed again after layer 4 (index 4), a
     # 27-wide direction encoding meeting the 256 feature in a 128 layer.
-    params = networks.init_params(jax.random.key(0), Config())
+    params = samplers.init_params(jax.random.key(0), Config())
     assert set(params) == {"coarse", "fine"}
     kernels = {name: layer["kernel"].shape for name, layer in params["fine"].items()}
     assert kernels["trunk_0"] == (63, 256) and kernels["trunk_4"] == (256, 256)
@@ -101,7 +102,7 @@ def test_initial_parameters_are_glorot_uniform_like_flax_draws_them():
     # tree of shapes and dtypes, biases 0, and every kernel uniform on the Glorot
     # interval (its bounds, mean and variance), each layer and network drawn apart.
     cfg = Config()
-    params = networks.init_params(jax.random.key(0), cfg)
+    params = samplers.init_params(jax.random.key(0), cfg)
     points = jnp.zeros((1, 1, encoding.encoded_size(3, cfg.num_freqs_xyz, True)))
     dirs = jnp.zeros((1, encoding.encoded_size(3, cfg.num_freqs_dir, True)))
     flax_params = jax.jit(networks.make_mlp(cfg).init)(jax.random.key(0), points, dirs)["params"]

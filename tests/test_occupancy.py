@@ -15,6 +15,7 @@ from jaxnerf.errors import ConfigError
 from jaxnerf.nerf import occupancy_grid as grid_lib
 from jaxnerf.nerf import ray_marching, sampling, volume_rendering
 from jaxnerf.nerf.rays import Rays, unit_vectors
+from jaxnerf.nerf.samplers import occupancy
 from jaxnerf.training import train_step
 
 BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
@@ -326,19 +327,19 @@ def test_unvisited_cells_and_the_warm_up_count_as_occupied(tiny_config):
         tiny_config, sampler="occupancy", grid_resolution=8, grid_update_every=4,
         grid_update_cells=8**3 // 4, grid_warmup_steps=7,
     )  # fmt: skip
-    assert train_step.first_grid_update(config) == 8
+    assert occupancy.first_grid_update(config) == 8
     state = train_step.init_state(config)
     key = jax.random.key(0)
-    updated_grid = jax.jit(train_step.updated_grid, static_argnums=4)
+    updated_grid = jax.jit(occupancy.updated_grid, static_argnums=4)
     threshold = functools.partial(
         grid_lib.occupied_cells,
         step_size=grid_lib.march_step(config.grid_bounds, config.march_steps),
         threshold=config.grid_threshold,
     )
     for step in (3, 4):
-        same = updated_grid(state.grid, state.params, jnp.asarray(step), key, config)
+        same = updated_grid(state.sampler_state, state.params, jnp.asarray(step), key, config)
         assert bool(jnp.all(same.density == grid_lib.UNVISITED)) and bool(jnp.all(same.occupied))
-    first = updated_grid(state.grid, state.params, jnp.asarray(8), key, config)
+    first = updated_grid(state.sampler_state, state.params, jnp.asarray(8), key, config)
     assert bool(jnp.all(first.density >= 0))
     np.testing.assert_array_equal(first.occupied.reshape(-1), threshold(first.density))
     assert not bool(jnp.all(first.occupied))  # The untrained network leaves cells empty.

@@ -85,7 +85,7 @@ def test_training_learns_and_the_grid_skips_empty_space(reference_run):
     # After the warm-up the grid is thresholded: some cells are empty, rays miss them.
     assert rows[-1]["grid_occupied"] < 0.9
     assert rows[-1]["rays_empty"] > 0 and rows[-1]["samples_per_ray"] > 0
-    assert bool(jnp.all(state.grid.density >= 0))  # Every cell visited by now.
+    assert bool(jnp.all(state.sampler_state.density >= 0))  # Every cell visited by now.
 
 
 @pytest.mark.slow
@@ -94,8 +94,8 @@ def test_the_grid_is_in_the_checkpoint_and_its_digest(reference_run, occupancy_c
     checkpointer = checkpoints.Checkpointer(train_dir)
     restored = checkpointer.restore(train_step.init_state(occupancy_config))
     checkpointer.close()
-    assert leaves_equal(restored.grid, state.grid)
-    changed = dataclasses.replace(state, grid=grid_lib.init_grid(16))
+    assert leaves_equal(restored.sampler_state, state.sampler_state)
+    changed = dataclasses.replace(state, sampler_state=grid_lib.init_grid(16))
     assert checkpoints.state_digest(changed) != checkpoints.state_digest(state)
 
 
@@ -123,7 +123,7 @@ def test_killed_occupancy_run_resumes_bit_for_bit(reference_run, occupancy_confi
     assert int(final.step) == MAX_STEPS
     assert leaves_equal(final.params, reference.params)
     assert leaves_equal(final.opt_state, reference.opt_state)
-    assert leaves_equal(final.grid, reference.grid)
+    assert leaves_equal(final.sampler_state, reference.sampler_state)
 
 
 @pytest.mark.slow
@@ -142,7 +142,7 @@ def test_eval_and_render_use_the_saved_grid(reference_run, occupancy_config):
     state, train_dir = reference_run
     config, restored = run_folder.restore_run(str(train_dir))
     result = evaluation.evaluate(
-        config, restored.params, int(restored.step), "test", grid=restored.grid,
+        config, restored.model, int(restored.step), "test",
         out_root=train_dir / "with_grid",
     )  # fmt: skip
     test = datasets.load_split(config, "test")
@@ -154,7 +154,7 @@ def test_eval_and_render_use_the_saved_grid(reference_run, occupancy_config):
     assert saved["samples_per_ray"] == pytest.approx(
         np.mean([row["samples_per_ray"] for row in saved["images"]])
     )
-    direct = model.render_image(state.params, rays, config, config.chunk, grid=state.grid)
+    direct = model.render_image(state.model, rays, config, config.chunk)
     assert saved["images"][0]["samples_per_ray"] == pytest.approx(np.mean(direct["samples"]))
     np.testing.assert_allclose(
         result["images"][0]["psnr"],
@@ -162,20 +162,22 @@ def test_eval_and_render_use_the_saved_grid(reference_run, occupancy_config):
         rtol=1e-3,
     )
     # An empty grid renders the background only: the saved grid is what shaped the image.
-    empty = dataclasses.replace(state.grid, occupied=jnp.zeros_like(state.grid.occupied))
-    blank = model.render_image(state.params, rays, config, config.chunk, grid=empty)
+    empty = dataclasses.replace(
+        state.sampler_state, occupied=jnp.zeros_like(state.sampler_state.occupied)
+    )
+    blank = model.render_image(model.TrainedModel(state.params, empty), rays, config, config.chunk)
     assert float(blank["acc"].max()) == 0.0 and float(direct["acc"].max()) > 0.5
     assert int(blank["samples"].max()) == 0 and int(direct["samples"].max()) > 0
     # The grid of the run, not a fresh one: a fresh grid has every cell occupied.
     fresh = model.render_image(
-        state.params, rays, config, config.chunk, grid=grid_lib.init_grid(16)
+        model.TrainedModel(state.params, grid_lib.init_grid(16)), rays, config, config.chunk
     )
     assert fresh["samples"].sum() > direct["samples"].sum()
     with pytest.raises(ValueError, match="grid"):
-        model.render_image(state.params, rays, config)
+        model.render_image(model.TrainedModel(state.params), rays, config)
 
     out = render.render_path(
-        config, restored.params, int(restored.step), num_frames=2, grid=restored.grid,
+        config, restored.model, int(restored.step), num_frames=2,
         out_root=train_dir / "frames",
     )  # fmt: skip
     assert (out / "rgb.gif").is_file() and (out / "acc_001.png").is_file()
@@ -201,9 +203,10 @@ for _ in range(steps):
 flat = lambda tree: np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(tree)])
 test = datasets.load_split(data_cfg, "test")
 rays = datasets.camera_rays(test.height, test.width, test.focal, test.camera_to_worlds[0], cfg)
-image = model.render_image(state.params, rays, cfg, data_cfg.chunk, mesh, state.grid)
-np.savez(sys.argv[2], params=flat(state.params), grid=np.asarray(state.grid.density),
-         occupied=np.asarray(state.grid.occupied), rgb=image["rgb"], samples=image["samples"])
+image = model.render_image(state.model, rays, cfg, data_cfg.chunk, mesh)
+grid = state.sampler_state
+np.savez(sys.argv[2], params=flat(state.params), grid=np.asarray(grid.density),
+         occupied=np.asarray(grid.occupied), rgb=image["rgb"], samples=image["samples"])
 """
 
 
@@ -225,14 +228,14 @@ def test_two_devices_train_and_render_like_one(reference_run, occupancy_config, 
     out = np.load(tmp_path / "out.npz")
     flat = np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(state.params)])
     np.testing.assert_allclose(out["params"], flat, rtol=1e-4, atol=2e-6)
-    np.testing.assert_allclose(out["grid"], state.grid.density, rtol=1e-4, atol=1e-5)
-    np.testing.assert_array_equal(out["occupied"], state.grid.occupied)
+    np.testing.assert_allclose(out["grid"], state.sampler_state.density, rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(out["occupied"], state.sampler_state.occupied)
     config = occupancy_config.for_compile()
     test = datasets.load_split(occupancy_config, "test")
     test_rays = datasets.camera_rays(
         test.height, test.width, test.focal, test.camera_to_worlds[0], config
     )
-    image = model.render_image(state.params, test_rays, config, config.chunk, None, state.grid)
+    image = model.render_image(state.model, test_rays, config, config.chunk, None)
     np.testing.assert_allclose(out["rgb"], image["rgb"], atol=1e-5)
     np.testing.assert_array_equal(out["samples"], image["samples"])
 
@@ -244,7 +247,7 @@ def test_hierarchical_checkpoints_keep_the_layout_without_a_grid(tiny_config, tm
     import orbax.checkpoint as ocp
 
     state = train_step.init_state(tiny_config)
-    assert state.grid is None
+    assert state.sampler_state is None
     checkpointer = checkpoints.Checkpointer(tmp_path, writer=True)
     checkpointer.save(state)
     checkpointer.close()

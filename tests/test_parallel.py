@@ -206,7 +206,7 @@ out["padding"] = np.array(store_pixels.shape[0] - layout.num_rays)
 
 test = datasets.load_split(data_cfg, "test")
 rays = datasets.camera_rays(test.height, test.width, test.focal, test.camera_to_worlds[0], cfg)
-image = model.render_image(train_step.init_state(cfg).params, rays, cfg, data_cfg.chunk, mesh)
+image = model.render_image(train_step.init_state(cfg).model, rays, cfg, data_cfg.chunk, mesh)
 for key in ("rgb", "depth", "acc"):
     out[f"render_{key}"] = image[key]
 np.savez(sys.argv[2], **out)
@@ -239,7 +239,7 @@ def test_four_devices_train_and_render_like_one(odd_config, plain_run, tmp_path)
     cfg = odd_config.for_compile()
     test = datasets.load_split(odd_config, "test")
     rays = datasets.camera_rays(test.height, test.width, test.focal, test.camera_to_worlds[0], cfg)
-    whole = model.render_image(train_step.init_state(cfg).params, rays, cfg, odd_config.chunk)
+    whole = model.render_image(train_step.init_state(cfg).model, rays, cfg, odd_config.chunk)
     for key in ("rgb", "depth", "acc"):
         np.testing.assert_allclose(out[f"render_{key}"], whole[key], atol=1e-5)
 

@@ -7,8 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxnerf import devices
 from jaxnerf.config import Config
-from jaxnerf.nerf import model, rays, reference
+from jaxnerf.nerf import grouping, model, rays, reference
+from jaxnerf.nerf.samplers import hierarchical, sampler_for
 from jaxnerf.training import train_step
 
 
@@ -50,14 +52,14 @@ def trained_params(config):
 # The plain NeRF compiled (op by op it is slow), like the fast path it is compared with.
 plain_render = jax.jit(reference.render, static_argnames="config")
 plain_step = jax.jit(reference.train_step, static_argnames="config")
-fast_render = jax.jit(model.render_rays, static_argnames="config")
+fast_render = jax.jit(hierarchical.render_rays, static_argnames="config")
 
 
 @pytest.mark.slow
 def test_randomized_pass_matches_the_plain_nerf(config, trained_params):
     params = trained_params
     batch = _rays(24)
-    noise = model.draw_noise(jax.random.key(3), 24, config)
+    noise = hierarchical.draw_noise(jax.random.key(3), 24, config)
     fast = fast_render(params, batch, config, noise)
     plain = plain_render(params, batch, config, noise)
     for result, (color, depth, acc, weights) in zip(fast, plain, strict=True):
@@ -74,7 +76,7 @@ def test_grouped_and_chunked_render_matches_the_plain_nerf(config, trained_param
     cfg = dataclasses.replace(config, group_rays=group_rays)
     params = trained_params
     batch = _rays(50)  # Neither the chunk nor the group divides it.
-    image = model.render_image(params, batch, cfg, chunk=24)
+    image = model.render_image(model.TrainedModel(params), batch, cfg, chunk=24)
     color, depth, acc, _ = plain_render(params, batch, cfg)[-1]
     np.testing.assert_allclose(image["rgb"], color, atol=2e-5)
     np.testing.assert_allclose(image["acc"], acc, atol=2e-5)
@@ -91,7 +93,7 @@ def test_train_step_matches_the_plain_step(config):
         # The batch and draws of step k, as train_step makes them from (seed, k).
         batch_key, render_key = jax.random.split(train_step.step_key(cfg, plain.step))
         index = jax.random.randint(batch_key, (cfg.batch_size,), 0, 200)
-        noise = model.draw_noise(render_key, cfg.batch_size, cfg)
+        noise = hierarchical.draw_noise(render_key, cfg.batch_size, cfg)
         batch = rays.Rays(*(x[index] for x in all_rays))
         plain, plain_loss = plain_step(plain, batch, all_pixels[index], noise, cfg)
         fast, stats = train_step.train_step(fast, all_rays, all_pixels, cfg)
@@ -109,8 +111,8 @@ def test_grouping_changes_only_the_order_of_sums(config):
     loss_and_grads = jax.jit(train_step.loss_and_grads, static_argnames=("config", "mesh"))
     for group_rays in (24, 3):
         cfg = dataclasses.replace(config, group_rays=group_rays)
-        assert model.group_size(24, cfg) == group_rays
-        loss, stats, grads = loss_and_grads(params, jax.random.key(7), batch, pixels, cfg)
+        assert sampler_for(cfg).group_size(24, cfg) == group_rays
+        loss, stats, grads = loss_and_grads(params, None, jax.random.key(7), batch, pixels, cfg)
         outputs.append((loss, stats, grads))
     for loss, stats, grads in outputs[1:]:
         np.testing.assert_allclose(loss, outputs[0][0], rtol=1e-6)
@@ -122,13 +124,14 @@ def test_grouping_changes_only_the_order_of_sums(config):
 
 def test_group_size_divides_the_batch_and_splits_over_devices(config):
     cpu_auto = dataclasses.replace(config, num_coarse_samples=64, num_fine_samples=128)
-    assert model.group_size(1024, cpu_auto) == model.CPU_SAMPLES_PER_GROUP // 192
+    assert sampler_for(cpu_auto).group_size(1024, cpu_auto) == grouping.CPU_SAMPLES_PER_GROUP // 192
     # The largest multiple of the device count that divides the batch and is at most
     # the target (worked out by hand), so groups really are smaller than the batch.
     cases = [(24, 5, 1, 4), (1000, 64, 8, 40), (96, 1, 4, 4), (7, 3, 1, 1), (48, 48, 2, 48)]
-    for batch, target, devices, expected in cases:
+    for batch, target, num_devices, expected in cases:
         cfg = dataclasses.replace(config, group_rays=target)
-        assert model.group_size(batch, cfg, devices) == expected, (batch, target, devices)
+        got = sampler_for(cfg).group_size(batch, cfg, num_devices)
+        assert got == expected, (batch, target, num_devices)
 
 
 @pytest.mark.slow
@@ -152,17 +155,17 @@ def test_mixed_precision_stays_close_and_keeps_float32_state(config, trained_par
 
 def test_auto_chunk_follows_free_memory(config, monkeypatch):
     big = dataclasses.replace(config, group_rays=16)
-    monkeypatch.setattr(model, "free_memory_bytes", lambda device=None: 64 << 30)
+    monkeypatch.setattr(devices, "free_memory_bytes", lambda device=None: 64 << 30)
     roomy = model.auto_chunk(40000, big)
-    monkeypatch.setattr(model, "free_memory_bytes", lambda device=None: 1 << 20)
+    monkeypatch.setattr(devices, "free_memory_bytes", lambda device=None: 1 << 20)
     tight = model.auto_chunk(40000, big)
-    assert tight < roomy <= model.MAX_AUTO_CHUNK
+    assert tight < roomy <= grouping.MAX_AUTO_CHUNK
     for chunk in (roomy, tight):
         assert chunk % 16 == 0
         num_chunks = -(-40000 // chunk)
         assert num_chunks * chunk - 40000 < 16 * num_chunks  # Padding below a group per chunk.
     # Without grouping (as on an accelerator) each ray's samples count against memory.
-    monkeypatch.setattr(model, "group_size", lambda batch, cfg, devices=1: batch)
+    monkeypatch.setattr(grouping, "group_size", lambda batch, cfg, samples, devices=1: batch)
     whole = model.auto_chunk(40000, big, num_devices=4)
     assert whole % 4 == 0 and whole < tight
 
@@ -171,8 +174,8 @@ def test_auto_chunk_follows_free_memory(config, monkeypatch):
 def test_auto_chunk_renders_the_same_image(config, trained_params):
     params = trained_params
     batch = _rays(30)
-    auto = model.render_image(params, batch, config, chunk=0)
-    given = model.render_image(params, batch, config, chunk=8)
+    auto = model.render_image(model.TrainedModel(params), batch, config, chunk=0)
+    given = model.render_image(model.TrainedModel(params), batch, config, chunk=8)
     np.testing.assert_allclose(auto["rgb"], given["rgb"], atol=1e-6)
 
 

@@ -348,3 +348,31 @@ def test_deepvoxels_layout_holds_opencv_poses_intrinsics_and_rgb_on_white(
             assert rgb.shape == (SIZE, SIZE, 3) and rgb.dtype == np.uint8
             np.testing.assert_allclose(rgb / 255.0, expected, atol=0.5 / 255 + 1e-9)
             assert np.all(rgb[0, 0] == 255)  # A background corner: white.
+
+
+def test_the_backdrop_fills_every_missed_ray_and_leaves_the_objects(tmp_path) -> None:
+    """The scene with a background: opaque everywhere, the objects' pixels those of the
+    textured objects alone, and the backdrop met on the sphere of its radius."""
+    pose = builtin.orbit_pose(0.7, np.deg2rad(20))
+    focal = builtin.focal_from_image_size(24)
+    alone = ray_tracer.render_scene_image(pose, 24, 24, focal, supersample=1, textured=True)
+    inside = ray_tracer.render_scene_image(
+        pose, 24, 24, focal, supersample=1, textured=True, backdrop=True
+    )
+    assert np.all(inside[..., 3] == 1.0)
+    hit = alone[..., 3] == 1.0
+    assert 0 < hit.sum() < hit.size  # The view holds both objects and background.
+    np.testing.assert_array_equal(inside[hit, :3], alone[hit, :3])
+    # Closed form: from the origin every direction meets the sphere at its radius, so
+    # the colour of direction d is the texture at radius * d.
+    directions = ray_tracer._unit((0.3, -0.2, 0.9)), ray_tracer._unit((-1.0, 0.1, -0.1))
+    directions = np.asarray(directions)
+    colors = ray_tracer.backdrop_color(np.zeros((2, 3)), directions)
+    offset = ray_tracer.backdrop_color(0.5 * directions, directions)  # Nearer, same point.
+    np.testing.assert_allclose(colors, offset, atol=1e-12)
+    far_away = ray_tracer.backdrop_color(np.zeros((2, 3)), -directions)
+    assert not np.allclose(colors, far_away)
+    scene = builtin.write_builtin_scene(tmp_path / "s", image_size=16, num_train=2, num_val=1,
+                                        num_test=1, backdrop=True)  # fmt: skip
+    image = iio.imread(scene / "train" / "r_0.png")
+    assert image.shape == (16, 16, 4) and np.all(image[..., 3] == 255)

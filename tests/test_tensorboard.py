@@ -152,9 +152,7 @@ def test_validation_panels_are_the_render_of_the_view(resumed_run):
     # The view as the reader makes it at twice the factor (its own downsampling and focal).
     split = datasets.load_split(dataclasses.replace(cfg, factor=2 * cfg.factor), "val")
     rays = datasets.camera_rays(8, 8, split.focal, split.camera_to_worlds[0], cfg)
-    rendered = model.render_image(
-        state.params, rays, cfg, cfg.chunk, devices.device_mesh(), state.grid
-    )
+    rendered = model.render_image(state.model, rays, cfg, cfg.chunk, devices.device_mesh())
     np.testing.assert_array_equal(last[:, :8], to_uint8(split.images[0]))
     np.testing.assert_array_equal(last[:, 8:16], to_uint8(rendered["rgb"]))
     assert last[:, 16:].std() > 0  # The depth panel shows something.

@@ -124,7 +124,7 @@ def test_evaluate_writes_images_and_metrics(scene_config, tmp_path):
     cfg = dataclasses.replace(scene_config, train_dir=str(tmp_path))
     train_lib.train(cfg, until_step=3)
     restored_cfg, state = run_folder.restore_run(str(tmp_path))
-    result = evaluation.evaluate(restored_cfg, state.params, int(state.step), "test")
+    result = evaluation.evaluate(restored_cfg, state.model, int(state.step), "test")
     out = tmp_path / "eval_test_3"
     saved = json.loads((out / "metrics.json").read_text())
     assert saved["psnr"] == pytest.approx(result["psnr"]) and len(saved["images"]) == 2
@@ -138,7 +138,7 @@ def test_render_path_writes_frames_and_gif(scene_config, tmp_path):
 
     cfg = dataclasses.replace(scene_config, train_dir=str(tmp_path))
     state = train_lib.train(cfg, until_step=2)
-    out = render.render_path(cfg, state.params, 2, num_frames=2)
+    out = render.render_path(cfg, state.model, 2, num_frames=2)
     assert out.name == "render_orbit_2"
     frames = iio.imread(out / "rgb.gif")
     assert frames.shape[:3] == (2, 16, 16)

@@ -60,7 +60,7 @@ def _expected_render(cfg, state, camera, rows, chunk, mesh):
     height, width = rows, round(rows * camera.aspect)
     focal = 0.5 * height / np.tan(0.5 * camera.fov)
     rays = datasets.camera_rays(height, width, focal, _viser_pose(camera).astype(np.float32), cfg)
-    return model.render_image(state.params, rays, cfg, chunk, mesh, state.grid)
+    return model.render_image(state.model, rays, cfg, chunk, mesh)
 
 
 def test_quaternions_and_axes_follow_viser():
@@ -115,7 +115,7 @@ def run_viewer(tiny_run, tmp_path_factory):
     # Full frames of the training images' 16 rows: with a square canvas, the shapes
     # that the rest of the module compiles.
     live = live_view.Viewer(cfg, split, "127.0.0.1", 0, out_dir=out_dir, rows=split.height)
-    live.set_model(2, state.params, state.grid)
+    live.set_model(2, state.model)
     return live
 
 
@@ -134,9 +134,7 @@ def test_a_viewer_frame_of_a_training_camera_is_render_image_of_its_rays(tiny_ru
         run_viewer.chunk, run_viewer.mesh, still_wanted=lambda: True,
     )  # fmt: skip
     rays = datasets.camera_rays(split.height, split.width, split.focal, pose, cfg)
-    want = model.render_image(
-        state.params, rays, cfg, run_viewer.chunk, run_viewer.mesh, state.grid
-    )
+    want = model.render_image(state.model, rays, cfg, run_viewer.chunk, run_viewer.mesh)
     for key in ("rgb", "depth", "acc"):
         np.testing.assert_allclose(got[key], want[key], atol=1e-5)
     rgb = to_uint8(want["rgb"]).astype(int)

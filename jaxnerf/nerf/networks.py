@@ -298,16 +298,6 @@ def point_inputs(points: jnp.ndarray, config: Config) -> jnp.ndarray:
     return encoding.positional_encoding(points, config.num_freqs_xyz, config.include_input)
 
 
-def init_params(key: jax.Array, config: Config) -> Params:
-    """Parameters of the coarse (and, with fine samples, the fine) network, or of the
-    occupancy sampler's one network.
-
-    Returns: {"coarse": ..., "fine": ...} (no "fine" when num_fine_samples is 0);
-      {"field": ...} with the occupancy sampler.
-    """
-    return _init_params(key, config.for_rendering())
-
-
 def glorot_uniform_params(key: jax.Array, shapes: Any) -> Params:
     """Parameters of the shapes of `shapes` (a tree of ShapeDtypeStructs, as
     jax.eval_shape gives Flax's init): every 2-D kernel [fan_in, fan_out] drawn
@@ -338,20 +328,20 @@ def glorot_uniform_params(key: jax.Array, shapes: Any) -> Params:
 
 # One program instead of the dozens of one-operation programs Flax's init compiles
 # when run op by op, each compiled apart.
-@functools.partial(jax.jit, static_argnames="config")
-def _init_params(key: jax.Array, config: Config) -> Params:
+@functools.partial(jax.jit, static_argnames=("config", "names"))
+def init_networks(key: jax.Array, config: Config, names: tuple[str, ...]) -> Params:
+    """Parameters of one network (make_mlp(config)) for each of `names` (at most two:
+    the first drawn from the first half of key's split, the second from the other).
+
+    config: a for_rendering() config (static). Returns: {name: parameters}.
+    """
     mlp = make_mlp(config)
     points = point_inputs(jnp.zeros((1, 1, 3)), config)
     dirs = viewdir_inputs(jnp.zeros((1, 3)), config)
     # Flax's init only for the shapes (traced, never run); the values in one draw.
     shapes = jax.eval_shape(mlp.init, key, points, dirs)["params"]
-    coarse_key, fine_key = jax.random.split(key)
-    if config.sampler == "occupancy":
-        return {"field": _network_params(coarse_key, shapes)}
-    params = {"coarse": _network_params(coarse_key, shapes)}
-    if config.num_fine_samples > 0:
-        params["fine"] = _network_params(fine_key, shapes)
-    return params
+    keys = jax.random.split(key)
+    return {name: _network_params(keys[i], shapes) for i, name in enumerate(names)}
 
 
 def _network_params(key: jax.Array, shapes: Any) -> Params:

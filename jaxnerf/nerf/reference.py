@@ -7,7 +7,7 @@ transmittance, counting instead of searching, rays in groups) agree with it, and
 the benchmark times it beside them. Each function follows the paper and its code
 as directly as it can: concatenations, sin and cos, cumprod, searchsorted, the
 whole batch at once. It reads the same parameters (networks.init_params) and takes
-the same random draws (model.RayNoise).
+the same random draws (samplers.hierarchical.RayNoise).
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import optax
 
 from jaxnerf.config import Config
-from jaxnerf.nerf import model
 from jaxnerf.nerf.rays import Rays
+from jaxnerf.nerf.samplers.hierarchical import RayNoise
 
 
 def encode(x: jnp.ndarray, num_freqs: int, include_input: bool) -> jnp.ndarray:
@@ -96,7 +96,7 @@ def invert_cdf(bins: jnp.ndarray, weights: jnp.ndarray, u: jnp.ndarray) -> jnp.n
     return jax.vmap(one_ray)(cdf, bins, u)
 
 
-def render(params: Any, rays: Rays, config: Config, noise: model.RayNoise | None = None):
+def render(params: Any, rays: Rays, config: Config, noise: RayNoise | None = None):
     """The coarse-to-fine pass over rays [batch] (noise None: deterministic).
 
     Returns [(color, depth, acc, weights) of coarse, (the same) of fine].
@@ -146,7 +146,7 @@ def render(params: Any, rays: Rays, config: Config, noise: model.RayNoise | None
     return [coarse, field(params["fine"], fine_t, None if noise is None else noise.fine_density)]
 
 
-def loss(params: Any, rays: Rays, pixels: jnp.ndarray, noise: model.RayNoise, config: Config):
+def loss(params: Any, rays: Rays, pixels: jnp.ndarray, noise: RayNoise, config: Config):
     """Sum over passes of the mean squared error against pixels [batch, 3]."""
     return sum(jnp.mean((color - pixels) ** 2) for color, *_ in render(params, rays, config, noise))
 
@@ -174,7 +174,7 @@ def optimizer(config: Config) -> optax.GradientTransformation:
     )
 
 
-def train_step(state: Any, rays: Rays, pixels: jnp.ndarray, noise: model.RayNoise, config: Config):
+def train_step(state: Any, rays: Rays, pixels: jnp.ndarray, noise: RayNoise, config: Config):
     """One Adam step on the given batch (no grouping, no guards). Returns (state, loss)."""
     value, grads = jax.value_and_grad(loss)(state.params, rays, pixels, noise, config)
     updates, opt_state = optimizer(config).update(grads, state.opt_state, state.params)

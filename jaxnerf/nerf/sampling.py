@@ -3,7 +3,7 @@ the uniform march steps of the occupancy sampler compacted into fixed budgets.
 
 The functions take their random draws as arrays (None: the deterministic samples of
 evaluation), so a batch can be processed in groups of rays with the draws of the
-whole batch; model.draw_noise makes them from a key.
+whole batch; samplers.hierarchical.draw_noise makes them from a key.
 """
 
 from typing import NamedTuple

@@ -102,14 +102,25 @@ def state_digest(state: Any) -> str:
     return digest.hexdigest()
 
 
+# The name of the sampler's state on disk: "grid", the name it had when the occupancy
+# grid was the only one, so that checkpoints written then still restore.
+_SAMPLER_STATE_ON_DISK = "grid"
+
+
 def _on_disk(state: TrainState) -> dict[str, Any]:
-    """The tree a checkpoint holds: the state's fields, the grid only when there is one
-    (so the hierarchical sampler's checkpoints keep the layout they had before the
-    occupancy grid, and older ones still restore)."""
+    """The tree a checkpoint holds: the state's fields, the sampler's state only when
+    there is one (so the hierarchical sampler's checkpoints keep the layout they had
+    before the occupancy grid, and older ones still restore)."""
     tree = {"step": state.step, "params": state.params, "opt_state": state.opt_state}
-    if state.grid is not None:
-        tree["grid"] = state.grid
+    if state.sampler_state is not None:
+        tree[_SAMPLER_STATE_ON_DISK] = state.sampler_state
     return tree
+
+
+def _from_disk(tree: dict[str, Any]) -> TrainState:
+    fields = dict(tree)
+    sampler_state = fields.pop(_SAMPLER_STATE_ON_DISK, None)
+    return TrainState(**fields, sampler_state=sampler_state)
 
 
 def _one_line(error: BaseException, limit: int = 300) -> str:
@@ -242,7 +253,7 @@ class Checkpointer:
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _on_disk(like))
         with _settling_event_loops():
             restored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
-        state = TrainState(**restored)
+        state = _from_disk(restored)
         digest = info.pop("digest", None)  # None: written before digests were recorded.
         if digest is not None and digest != state_digest(state):
             raise ValueError("its contents differ from the digest recorded when it was saved")

@@ -10,6 +10,7 @@ from jaxnerf import config as config_lib
 from jaxnerf import devices
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
+from jaxnerf.nerf.samplers import sampler_for
 
 
 def _resolved(path: str) -> str:
@@ -51,9 +52,7 @@ def check_resume_config(config: Config, saved_path: pathlib.Path) -> list[str]:
         )
 
     safe = config_lib.SAFE_TO_CHANGE_ON_RESUME
-    if saved.sampler == "occupancy":
-        # Each group of rays has its share of the sample budget: grouping decides which
-        # rays fit, so it changes what is trained.
+    if sampler_for(saved).grouping_changes_training:
         safe = safe - {"group_rays"}
     unsafe = [n for n in changed if n not in safe]
     if unsafe:

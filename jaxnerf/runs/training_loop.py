@@ -71,7 +71,7 @@ class TrainingRun:
         and image. Returns the seconds it took."""
         start = time.perf_counter()
         image, psnr = validation_view.render_validation(
-            self.val_view, state.params, self.config, self.layout.mesh, state.grid
+            self.val_view, state.model, self.config, self.layout.mesh
         )
         path = validation_view.panel_path(self.train_dir, step)
         if devices.is_main_process():

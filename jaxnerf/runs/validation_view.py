@@ -72,11 +72,10 @@ def panel(truth: np.ndarray, rendered: dict, near: float, far: float) -> np.ndar
 
 
 def render_validation(
-    view: ValidationView, params: model.Params, config: Config, mesh=None, grid=None
+    view: ValidationView, trained: model.TrainedModel, config: Config, mesh=None
 ) -> tuple[np.ndarray, float]:
-    """The view's panel and the PSNR of its render, with the given parameters (and the
-    occupancy sampler's grid)."""
-    rendered = model.render_image(params, view.rays, config, config.chunk, mesh, grid)
+    """The view's panel and the PSNR of its render by the trained model."""
+    rendered = model.render_image(trained, view.rays, config, config.chunk, mesh)
     return panel(view.truth, rendered, config.near, config.far), image_quality.psnr(
         rendered["rgb"], view.truth
     )

@@ -121,11 +121,14 @@ def write_builtin_scene(
     num_train: int = 100,
     num_val: int = 8,
     num_test: int = 16,
+    backdrop: bool = False,
 ) -> pathlib.Path:
     """Writes the scene to `out_dir` in nerf_synthetic layout and returns `out_dir`.
 
     Square images of `image_size` pixels; the seed drives only the train camera draws, so the
-    output is byte-identical for equal arguments.
+    output is byte-identical for equal arguments. backdrop: the textured objects inside
+    the textured backdrop of ray_tracer.BACKDROP_RADIUS, opaque images (a 360-degree
+    capture with a background); otherwise the plain objects on a transparent background.
     """
     if image_size < 1:
         raise ValueError(f"image_size must be >= 1, got {image_size}")
@@ -136,7 +139,9 @@ def write_builtin_scene(
         (out / split).mkdir(parents=True, exist_ok=True)
         frames = []
         for i, pose in enumerate(poses):
-            rgba = render_scene_image(pose, image_size, image_size, focal)
+            rgba = render_scene_image(
+                pose, image_size, image_size, focal, textured=backdrop, backdrop=backdrop
+            )
             iio.imwrite(out / split / f"r_{i}.png", _to_uint8(rgba), extension=".png")
             frames.append(
                 {
@@ -203,16 +208,18 @@ def write_deepvoxels_scene(
 
 
 def builtin_scene_dir(
-    seed: int = 0, image_size: int = 64, cache_root: str | None = None
+    seed: int = 0, image_size: int = 64, cache_root: str | None = None, backdrop: bool = False
 ) -> pathlib.Path:
     """Returns the cached scene folder, generating it once if it is missing.
 
     cache_root: defaults to $JAXNERF_CACHE, else ~/.cache/jaxnerf.
+    backdrop: the scene with a background (write_builtin_scene's backdrop).
     """
     if cache_root is None:
         cache_root = os.environ.get("JAXNERF_CACHE") or os.path.join("~", ".cache", "jaxnerf")
     root = pathlib.Path(cache_root).expanduser()
-    final = root / f"builtin_{DEFAULT_SCENE_VERSION}_seed{seed}_size{image_size}"
+    kind = "backdrop_" if backdrop else ""
+    final = root / f"builtin_{kind}{DEFAULT_SCENE_VERSION}_seed{seed}_size{image_size}"
     if final.is_dir():
         return final
     root.mkdir(parents=True, exist_ok=True)
@@ -220,7 +227,7 @@ def builtin_scene_dir(
     # under the final name, and concurrent runs do not write into each other's files.
     tmp = root / f".{final.name}.tmp-{os.getpid()}-{uuid.uuid4().hex}"
     try:
-        write_builtin_scene(tmp, seed=seed, image_size=image_size)
+        write_builtin_scene(tmp, seed=seed, image_size=image_size, backdrop=backdrop)
         try:
             os.rename(tmp, final)
         except OSError:

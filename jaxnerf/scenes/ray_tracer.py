@@ -224,6 +224,31 @@ def value_noise(points: np.ndarray) -> np.ndarray:
 TEXTURED_GROUND = Box(lo=(-1.4, -1.4, -0.64), hi=(1.4, 1.4, -0.6), color=(0.7, 0.62, 0.5))
 
 
+# The scene with a background: the objects inside a textured sphere (a room, a garden)
+# three times as far from them as the cameras, unlit (its colour is its own). Its
+# texture is coarser than the objects' (the coarsest cells half a unit wide, some 10
+# pixels of a 200x200 view at that distance), so a view resolves it, and two colours by
+# height (a floor below the horizon, walls above it) tell up from down.
+BACKDROP_RADIUS = 12.0
+BACKDROP_FREQUENCY = 0.5  # Scales the points: coarsest cells 1 / (0.5 * 4) units wide.
+BACKDROP_FLOOR = (0.45, 0.36, 0.28)
+BACKDROP_WALL = (0.55, 0.68, 0.85)
+
+
+def backdrop_color(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """The backdrop's colour [N, 3] where rays [N, 3] (origins inside the sphere, unit
+    directions) leave its sphere of radius BACKDROP_RADIUS."""
+    b = np.einsum("ij,ij->i", origins, directions)
+    c = np.einsum("ij,ij->i", origins, origins) - BACKDROP_RADIUS**2
+    t = -b + np.sqrt(np.maximum(b * b - c, 0.0))  # The far root: c < 0 inside.
+    points = origins + t[:, None] * directions
+    noise = value_noise(points * BACKDROP_FREQUENCY)
+    contrast = np.clip(0.5 + 2.5 * (noise - 0.5), 0.0, 1.0)
+    height = np.clip(0.5 + points[:, 2] / (0.2 * BACKDROP_RADIUS), 0.0, 1.0)[:, None]
+    base = (1.0 - height) * np.asarray(BACKDROP_FLOOR) + height * np.asarray(BACKDROP_WALL)
+    return np.clip(base * (0.3 + 1.4 * contrast)[:, None], 0.0, 1.0)
+
+
 def _objects(textured: bool) -> tuple[Sphere | Box, ...]:
     return SCENE_OBJECTS + (TEXTURED_GROUND,) if textured else SCENE_OBJECTS
 
@@ -285,6 +310,7 @@ def render_scene_image(
     focal: float,
     supersample: int = 2,
     textured: bool = False,
+    backdrop: bool = False,
 ) -> np.ndarray:
     """Ray-casts the built-in scene from one camera.
 
@@ -293,7 +319,10 @@ def render_scene_image(
     focal: focal length in pixels.
     supersample: s; each pixel averages s * s evenly spread sub-pixel rays.
     textured: surfaces carry value noise (value_noise) for structure from motion.
-    Returns [height, width, 4] float32 RGBA in [0, 1], straight alpha, background alpha 0.
+    backdrop: rays that miss the objects meet the textured backdrop (backdrop_color):
+      every pixel is opaque.
+    Returns [height, width, 4] float32 RGBA in [0, 1], straight alpha, background alpha 0
+      (alpha 1 everywhere with the backdrop).
     """
     pose = np.asarray(camera_to_world, dtype=np.float64)
     if pose.shape not in ((4, 4), (3, 4)):
@@ -322,6 +351,10 @@ def render_scene_image(
         rgb[start:stop], hit[start:stop] = _trace(
             origins[start:stop], dirs[start:stop], textured
         )
+        if backdrop:
+            missed = start + np.flatnonzero(~hit[start:stop])
+            rgb[missed] = backdrop_color(origins[missed], dirs[missed])
+            hit[start:stop] = True
 
     # Averaging premultiplied colour then dividing by alpha gives straight alpha whose edge
     # pixels keep the object's colour instead of fading towards the black background.

@@ -15,21 +15,28 @@ import optax
 from jaxnerf import devices
 from jaxnerf.config import Config
 from jaxnerf.metrics.image_quality import mse_to_psnr
-from jaxnerf.nerf import model, networks, ray_marching
-from jaxnerf.nerf import occupancy_grid as grid_lib
+from jaxnerf.nerf import grouping, model
 from jaxnerf.nerf import rays as rays_lib
+from jaxnerf.nerf.samplers import sampler_for
+from jaxnerf.nerf.samplers.base import combine_sums, zero_sums
 from jaxnerf.training import ray_store
 
 
 @flax.struct.dataclass
 class TrainState:
     """Everything a checkpoint holds: the step, the parameters, Adam's moments, and
-    the occupancy sampler's grid (grid.OccupancyGrid; None with the hierarchical one)."""
+    the sampler's state (the occupancy sampler's grid, occupancy_grid.OccupancyGrid;
+    None with the hierarchical one)."""
 
     step: jnp.ndarray
     params: Any
     opt_state: Any
-    grid: Any = None
+    sampler_state: Any = None
+
+    @property
+    def model(self) -> model.TrainedModel:
+        """What rendering needs of the state: the parameters and the sampler's state."""
+        return model.TrainedModel(self.params, self.sampler_state)
 
 
 def learning_rate(step: jnp.ndarray | int, config: Config) -> jnp.ndarray:
@@ -127,67 +134,13 @@ def state_shapes(config: Config) -> TrainState:
 @functools.partial(jax.jit, static_argnames="config")
 def _init_state(config: Config) -> TrainState:
     init_key, _ = jax.random.split(jax.random.key(config.seed))
-    params = networks.init_params(init_key, config)
+    sampler = sampler_for(config)
+    params = sampler.init_params(init_key, config)
     opt_state = make_optimizer(config).init(params)
-    grid = grid_lib.init_grid(config.grid_resolution) if config.sampler == "occupancy" else None
     return TrainState(
-        step=jnp.asarray(0, jnp.int32), params=params, opt_state=opt_state, grid=grid
-    )
-
-
-def grid_cells_per_update(config: Config) -> int:
-    """Cells visited per grid update: --grid_update_cells, or an eighth of the grid."""
-    cells = config.grid_resolution**3
-    return min(cells, config.grid_update_cells or max(1, cells // 8))
-
-
-def first_grid_update(config: Config) -> int:
-    """The step of the first grid update: the first multiple of grid_update_every at
-    or after grid_warmup_steps (updates inside the warm-up would change nothing)."""
-    every = config.grid_update_every
-    return -(-config.grid_warmup_steps // every) * every
-
-
-def updated_grid(
-    grid: grid_lib.OccupancyGrid, params: Any, step: jnp.ndarray, key: jax.Array, config: Config
-) -> grid_lib.OccupancyGrid:
-    """The grid as step `step` sees it, then thresholded into occupancy.
-
-    Every cell counts as occupied until the first update (first_grid_update), at the
-    end of the warm-up, which visits every cell, so thresholding starts from a grid of
-    the whole box. Later updates, on the multiples of grid_update_every, visit
-    grid_cells_per_update cells of the sweep and grid_update_occupied_cells occupied
-    ones. Other steps leave the grid unchanged. Traced; the updates run only on
-    their steps (lax.switch).
-    """
-    box = config.grid_bounds
-    step_length = grid_lib.march_step(box, config.march_steps)
-
-    def visit(grid: grid_lib.OccupancyGrid, cells: int, occupied_cells: int):
-        density = grid_lib.update_grid(
-            grid.density,
-            lambda points: model.density_at(params["field"], points, config),
-            key,
-            step // config.grid_update_every,
-            cells,
-            box,
-            config.grid_decay,
-            grid.occupied,
-            occupied_cells,
-        )
-        occupied = grid_lib.occupied_cells(density, step_length, config.grid_threshold)
-        return grid_lib.OccupancyGrid(density, occupied.reshape(density.shape))
-
-    def whole(grid: grid_lib.OccupancyGrid) -> grid_lib.OccupancyGrid:
-        return visit(grid, config.grid_resolution**3, 0)
-
-    def sweep(grid: grid_lib.OccupancyGrid) -> grid_lib.OccupancyGrid:
-        return visit(grid, grid_cells_per_update(config), config.grid_update_occupied_cells)
-
-    first = first_grid_update(config)
-    on_update = (step % config.grid_update_every == 0) & (step >= first)
-    branch = jnp.where(on_update, jnp.where(step == first, 1, 2), 0)
-    return jax.lax.switch(branch, [lambda g: g, whole, sweep], grid)
+        step=jnp.asarray(0, jnp.int32), params=params, opt_state=opt_state,
+        sampler_state=sampler.init_state(config),
+    )  # fmt: skip
 
 
 def step_key(config: Config, step: jnp.ndarray) -> jax.Array:
@@ -196,183 +149,51 @@ def step_key(config: Config, step: jnp.ndarray) -> jax.Array:
     return jax.random.fold_in(train_key, step)
 
 
-def _group_loss(
-    params: Any,
-    rays: rays_lib.Rays,
-    pixels: jnp.ndarray,
-    noise: model.RayNoise,
-    config: Config,
-    batch_size: int,
-) -> tuple[jnp.ndarray, tuple[jnp.ndarray, ...]]:
-    """A group's share of the batch loss, and its sums for the batch statistics."""
-    results = model.render_rays(params, rays, config, noise)
-    squared_errors = [jnp.sum((result.rgb - pixels) ** 2) for result in results]
-    acc = results[-1].acc
-    sums = (squared_errors[0], squared_errors[-1], jnp.sum(acc), jnp.min(acc), jnp.max(acc))
-    return sum(squared_errors) / (3 * batch_size), sums
-
-
 def loss_and_grads(
     params: Any,
+    sampler_state: Any,
     key: jax.Array,
     rays: rays_lib.Rays,
     pixels: jnp.ndarray,
     config: Config,
     mesh: Any = None,
 ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray], Any]:
-    """The loss (sum of the coarse and fine MSE against pixels [batch, 3]), its
-    statistics and its gradient, computed group by group (model.group_size).
+    """The sampler's loss against pixels [batch, C], its statistics and its gradient,
+    computed group by group (Sampler.group_size).
 
-    The draws of the whole batch are made first (model.draw_noise), so the result is
-    the same, up to the order of float sums, whatever the grouping. Only one group's
-    activations are alive at a time: memory is bounded by the group, not the batch.
+    The draws of the whole batch are made first (Sampler.draws), so that the
+    hierarchical sampler's result is the same, up to the order of float sums, whatever
+    the grouping (the occupancy sampler's groups each have their share of the budget,
+    so there the grouping decides which rays fit). Only one group's activations are
+    alive at a time: memory is bounded by the group, not the batch.
     mesh: the mesh the rays are split over (every group is split over it), or None.
-    Returns: loss, {"mse_coarse", "mse", "acc", "acc_min", "acc_max"}, gradients.
+    Returns: loss, the sampler's statistics (Sampler.finish), gradients.
     """
+    sampler = sampler_for(config)
     batch = pixels.shape[0]
-    noise = model.draw_noise(key, batch, config)
-    num_groups = batch // model.group_size(batch, config, 1 if mesh is None else mesh.size)
-    grad_fn = jax.value_and_grad(_group_loss, has_aux=True)
+    num_groups = batch // sampler.group_size(batch, config, 1 if mesh is None else mesh.size)
+    per_ray, per_group = sampler.draws(key, batch, num_groups, config)
+    grad_fn = jax.value_and_grad(sampler.group_loss, has_aux=True)
     if num_groups == 1:
-        (loss, sums), grads = grad_fn(params, rays, pixels, noise, config, batch)
-    else:
-
-        def add_group(carry, group):
-            (loss, sums), grads = grad_fn(params, *group, config, batch)
-            total_loss, total_sums, total_grads = carry
-            summed = tuple(a + b for a, b in zip(total_sums[:3], sums[:3], strict=True))
-            extremes = (jnp.minimum(total_sums[3], sums[3]), jnp.maximum(total_sums[4], sums[4]))
-            combined = summed + extremes
-            return (total_loss + loss, combined, jax.tree.map(jnp.add, total_grads, grads)), None
-
-        zero = jnp.zeros((), jnp.float32)
-        start = (zero, (zero, zero, zero, jnp.inf, -jnp.inf), jax.tree.map(jnp.zeros_like, params))
-        groups = model.to_groups((rays, pixels, noise), num_groups, mesh)
-        (loss, sums, grads), _ = jax.lax.scan(add_group, start, groups)
-    sq_coarse, sq_fine, acc_sum, acc_min, acc_max = sums
-    stats = {
-        "mse_coarse": sq_coarse / (3 * batch),
-        "mse": sq_fine / (3 * batch),
-        "acc": acc_sum / batch,
-        "acc_min": acc_min,
-        "acc_max": acc_max,
-    }
-    return loss, stats, grads
-
-
-def _occupancy_group_loss(
-    params: Any,
-    rays: rays_lib.Rays,
-    pixels: jnp.ndarray,
-    jitter: jnp.ndarray,
-    background: jnp.ndarray | None,
-    key: jax.Array,
-    occupied: jnp.ndarray,
-    config: Config,
-) -> tuple[jnp.ndarray, tuple[jnp.ndarray, ...]]:
-    """A group's summed squared error over the rays that fit, and its statistics' sums.
-
-    pixels: [group, 3] colours, or with a background [group, 3] colours, [group, 4]
-      premultiplied colours and alpha, composited here on it.
-    """
-    if background is not None:
-        pixels = pixels[:, :3] + (1.0 - pixels[:, 3:]) * background
-    noise = None
-    if config.density_noise > 0:
-        slots = rays.origins.shape[0] * config.samples_per_ray
-        noise = config.density_noise * jax.random.normal(key, (slots,))
-    phase = None
-    if config.max_samples_per_ray > 0:
-        phase = jax.random.uniform(jax.random.fold_in(key, 1), (rays.origins.shape[0],))
-    field = model.packed_field(params["field"], rays, config)
-    density = model.packed_density(params["field"], rays, config)
-    result = ray_marching.train_pass(
-        field, rays, occupied, config, jitter, noise, background, density, phase
-    )
-    fits = result.fits
-    squared_error = jnp.sum(jnp.where(fits[:, None], (result.rgb - pixels) ** 2, 0.0))
-    sums = (
-        squared_error,
-        jnp.sum(fits, dtype=jnp.float32),
-        jnp.sum(jnp.where(fits, result.acc, 0.0)),
-        jnp.min(jnp.where(fits, result.acc, jnp.inf)),
-        jnp.max(jnp.where(fits, result.acc, -jnp.inf)),
-        jnp.sum(result.num_samples, dtype=jnp.float32),
-        jnp.sum(result.num_kept == 0, dtype=jnp.float32),
-    )
-    return squared_error, sums
-
-
-def occupancy_loss_and_grads(
-    params: Any,
-    occupied: jnp.ndarray,
-    key: jax.Array,
-    rays: rays_lib.Rays,
-    pixels: jnp.ndarray,
-    config: Config,
-    mesh: Any = None,
-) -> tuple[jnp.ndarray, dict[str, jnp.ndarray], Any]:
-    """loss_and_grads for the occupancy sampler: the MSE over the rays of the batch
-    whose samples fit the step's budget (marching.train_pass), group by group.
-
-    Each group of rays (model.group_size) has its share of the budget, so unlike the
-    hierarchical sampler the grouping decides which rays fit.
-    Returns: loss, {"mse_coarse" (= "mse"), "mse", "acc", "acc_min", "acc_max",
-      "samples_per_ray" (network evaluations per ray of the batch), "rays_fit" and
-      "rays_empty" (fractions of the batch that fit, and whose march kept no step)},
-      gradients.
-    """
-    batch = pixels.shape[0]
-    jitter_key, noise_key, background_key = jax.random.split(key, 3)
-    jitter = jax.random.uniform(jitter_key, (batch,))
-    background = None
-    if config.random_background:
-        background = jax.random.uniform(background_key, (batch, 3))
-    num_groups = batch // model.group_size(batch, config, 1 if mesh is None else mesh.size)
-    keys = jax.random.split(noise_key, num_groups)
-    grad_fn = jax.value_and_grad(_occupancy_group_loss, has_aux=True)
-    if num_groups == 1:
+        first = jax.tree.map(lambda x: x[0], per_group)
         (_, sums), grads = grad_fn(
-            params, rays, pixels, jitter, background, keys[0], occupied, config
+            params, sampler_state, rays, pixels, per_ray, first, config, batch
         )
     else:
 
         def add_group(carry, group):
-            group_rays, group_pixels, group_jitter, group_background, group_key = group
+            group_rays, group_pixels, group_per_ray, group_extra = group
             (_, sums), grads = grad_fn(
-                params, group_rays, group_pixels, group_jitter, group_background, group_key,
-                occupied, config,
+                params, sampler_state, group_rays, group_pixels, group_per_ray, group_extra,
+                config, batch,
             )  # fmt: skip
             total_sums, total_grads = carry
-            combined = (
-                *(a + b for a, b in zip(total_sums[:3], sums[:3], strict=True)),
-                jnp.minimum(total_sums[3], sums[3]),
-                jnp.maximum(total_sums[4], sums[4]),
-                *(a + b for a, b in zip(total_sums[5:], sums[5:], strict=True)),
-            )
-            return (combined, jax.tree.map(jnp.add, total_grads, grads)), None
+            return (combine_sums(total_sums, sums), jax.tree.map(jnp.add, total_grads, grads)), None
 
-        zero = jnp.zeros((), jnp.float32)
-        start_sums = (zero, zero, zero, jnp.asarray(jnp.inf), jnp.asarray(-jnp.inf), zero, zero)
-        groups = model.to_groups((rays, pixels, jitter, background), num_groups, mesh) + (keys,)
-        (sums, grads), _ = jax.lax.scan(
-            add_group, (start_sums, jax.tree.map(jnp.zeros_like, params)), groups
-        )
-    squared_error, num_fit, acc_sum, acc_min, acc_max, num_samples, num_empty = sums
-    scale = 1.0 / (3.0 * jnp.maximum(num_fit, 1.0))
-    grads = jax.tree.map(lambda g: g * scale, grads)
-    mse = squared_error * scale
-    stats = {
-        "mse_coarse": mse,
-        "mse": mse,
-        "acc": acc_sum / jnp.maximum(num_fit, 1.0),
-        "acc_min": acc_min,
-        "acc_max": acc_max,
-        "samples_per_ray": num_samples / batch,
-        "rays_fit": num_fit / batch,
-        "rays_empty": num_empty / batch,
-    }
-    return mse, stats, grads
+        start = (zero_sums(sampler.sums), jax.tree.map(jnp.zeros_like, params))
+        groups = grouping.to_groups((rays, pixels, per_ray), num_groups, mesh) + (per_group,)
+        (sums, grads), _ = jax.lax.scan(add_group, start, groups)
+    return sampler.finish(sums, grads, batch)
 
 
 @functools.partial(
@@ -412,16 +233,15 @@ def train_step(
     else:
         rays, pixels = ray_store.gather_batch(all_rays, all_pixels, index, layout)
     mesh = None if layout is None else layout.mesh
-    grid = state.grid
-    if config.sampler == "occupancy":
-        grid_key = jax.random.fold_in(step_key(config, state.step), 1)
-        grid = updated_grid(grid, state.params, state.step, grid_key, config)
-        loss, stats, grads = occupancy_loss_and_grads(
-            state.params, grid.occupied, render_key, rays, pixels, config, mesh
-        )
-        stats["grid_occupied"] = jnp.mean(grid.occupied.astype(jnp.float32))
-    else:
-        loss, stats, grads = loss_and_grads(state.params, render_key, rays, pixels, config, mesh)
+    sampler = sampler_for(config)
+    state_key = jax.random.fold_in(step_key(config, state.step), 1)
+    sampler_state = sampler.updated_state(
+        state.sampler_state, state.params, state.step, state_key, config
+    )
+    loss, stats, grads = loss_and_grads(
+        state.params, sampler_state, render_key, rays, pixels, config, mesh
+    )
+    stats.update(sampler.state_stats(sampler_state))
     updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     # A non-finite loss or gradient must not reach the parameters or Adam's moments:
@@ -436,7 +256,9 @@ def train_step(
     )
     stats = dict(stats, loss=loss, psnr=mse_to_psnr(stats["mse"]), finite=finite)
     stats["lr"] = learning_rate(state.step, config)
-    new_state = TrainState(step=state.step + 1, params=params, opt_state=opt_state, grid=grid)
+    new_state = TrainState(
+        step=state.step + 1, params=params, opt_state=opt_state, sampler_state=sampler_state
+    )
     if layout is not None:
         new_state, stats = devices.constrain_replicated((new_state, stats), layout.mesh)
     return new_state, stats

@@ -4,7 +4,7 @@ render by model.render_image in bands of rows, and the image and depth a tab is 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -22,11 +22,10 @@ _EMPTY_DEPTH = 160.0
 
 
 class Snapshot(NamedTuple):
-    """What the viewer renders: a step's parameters and occupancy grid (or None)."""
+    """What the viewer renders: a step's trained model (parameters, sampler state)."""
 
     step: int
-    params: model.Params
-    grid: Any
+    trained: model.TrainedModel
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,24 +44,6 @@ class Frame(NamedTuple):
     rows: int
     full: bool
     image: np.ndarray
-
-
-def sampler_choices(config: Config) -> dict[str, tuple[str, list[int]]]:
-    """The sampler fields that can change at render time without retraining:
-    field -> (label, values), the trained value among them."""
-    if config.sampler == "occupancy":
-        steps = sorted({config.march_steps, 128, 256, 512, 1024})
-        return {"march_steps": ("March steps", steps)}
-    choices = {
-        "num_coarse_samples": (
-            "Coarse samples",
-            sorted({config.num_coarse_samples, 16, 32, 64, 128}),
-        )
-    }
-    if config.num_fine_samples > 0:  # 0 shows the coarse network alone.
-        fine = sorted({config.num_fine_samples, 0, 32, 64, 128, 256})
-        choices["num_fine_samples"] = ("Fine samples", fine)
-    return choices
 
 
 def render_frame(
@@ -90,7 +71,7 @@ def render_frame(
         if still_wanted is not None and not still_wanted():
             return None
         piece = jax.tree.map(lambda x, s=start: x[s : s + band], rays)
-        parts.append(model.render_image(snapshot.params, piece, config, chunk, mesh, snapshot.grid))
+        parts.append(model.render_image(snapshot.trained, piece, config, chunk, mesh))
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
 

@@ -39,6 +39,7 @@ from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 from jaxnerf.export.images import to_uint8
 from jaxnerf.nerf import model
+from jaxnerf.nerf.samplers import sampler_for
 from jaxnerf.scenes import reading
 from jaxnerf.viewer import browser_camera
 from jaxnerf.viewer.browser_camera import Intrinsics, ViewCamera
@@ -51,7 +52,6 @@ from jaxnerf.viewer.frames import (
     composite_depth,
     frame_image,
     render_frame,
-    sampler_choices,
 )
 from jaxnerf.viewer.serving import check_port_free, require_viser
 
@@ -65,8 +65,6 @@ DEFAULT_CHUNK = 4096
 # Training images drawn on their frustums: at most this many, this many pixels tall.
 MAX_THUMBNAILS = 300
 THUMBNAIL_ROWS = 48
-# The occupancy sampler's far bound in the viewer: its march ends at the box anyway.
-OCCUPANCY_VIEW_FAR = 1e4
 
 
 @dataclasses.dataclass
@@ -188,11 +186,11 @@ class Viewer:
             stopping.start()
             stopping.join(wait)
 
-    def set_model(self, step: int, params: model.Params, grid: Any = None) -> None:
+    def set_model(self, step: int, trained: model.TrainedModel) -> None:
         """What to render from now on (replicated onto the render devices once)."""
-        params, grid = devices.replicate((params, grid), self.mesh)
+        trained = devices.replicate(trained, self.mesh)
         with self._wake:
-            self._snapshot = Snapshot(int(step), params, grid)
+            self._snapshot = Snapshot(int(step), trained)
             self._model_version += 1
             now = time.monotonic()
             for tab in self._tabs.values():
@@ -232,8 +230,7 @@ class Viewer:
         ):
             return
         self._want_params = False
-        params, grid = jax.tree.map(jnp.copy, (state.params, state.grid))
-        self.set_model(step, params, grid)
+        self.set_model(step, jax.tree.map(jnp.copy, state.model))
 
     def frames(self) -> list[tuple[int, Frame]]:
         """The frames sent so far, oldest first, as (client id, Frame)."""
@@ -288,7 +285,7 @@ class Viewer:
         )  # fmt: skip
         mode.on_update(lambda _: self._change(mode=mode.value))
         rows.on_update(lambda _: self._change(rows=int(rows.value)))
-        choices = sampler_choices(self.config)
+        choices = sampler_for(self.config).render_time_fields(self.config)
         with gui.add_folder("Sampler"):
             for field, (label, values) in choices.items():
                 trained = getattr(self.config, field)
@@ -324,13 +321,11 @@ class Viewer:
         self._change(sampler=tuple(sorted((k, v) for k, v in sampler.items() if v != trained)))
 
     def render_config(self, settings: Settings) -> Config:
-        """The run's config with the panel's sampler overrides, and for the occupancy
-        sampler outside NDC without --near/--far: its steps are bounded by the grid's box
-        (as nerfstudio's box collider bounds rays), so a camera farther away than --far,
-        or nearer than --near, still sees the whole scene."""
+        """The run's config with the panel's sampler overrides, as the sampler renders a
+        free camera (Sampler.view_config: the occupancy sampler's steps outside NDC are
+        bounded by the grid's box, not by --near and --far)."""
         config = dataclasses.replace(self.config, **dict(settings.sampler))
-        if config.sampler == "occupancy" and not config.use_ndc:
-            config = dataclasses.replace(config, near=0.0, far=OCCUPANCY_VIEW_FAR)
+        config = sampler_for(config).view_config(config)
         return config.validate() if settings.sampler else config
 
     # Tabs and their cameras.

@@ -1,0 +1,172 @@
+"""What every sampler provides: the one interface that training, rendering and the apps
+see, whatever places a ray's samples.
+
+A sampler is a stateless object; everything it keeps from step to step is its state
+(None, or a pytree such as the occupancy grid), held in the train state and the
+checkpoints beside the parameters. Training runs a batch group by group
+(grouping.group_size): the sampler draws the batch's randomness, gives each group's
+loss with its statistics as named sums, and turns the summed statistics into the
+step's. Rendering takes one chunk of rays at a time.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh
+
+from jaxnerf.config import Config
+from jaxnerf.nerf import grouping, networks
+from jaxnerf.nerf.networks import Params
+from jaxnerf.nerf.rays import Rays
+
+# Statistics a group reports that combine over groups by their extreme, not their sum.
+_EXTREMES = {"acc_min": (jnp.minimum, jnp.inf), "acc_max": (jnp.maximum, -jnp.inf)}
+
+
+def combine_sums(total: dict[str, jnp.ndarray], group: dict[str, jnp.ndarray]) -> dict:
+    """Two groups' statistics as one: sums added, extremes (acc_min, acc_max) kept."""
+    return {name: _EXTREMES.get(name, (jnp.add,))[0](total[name], group[name]) for name in total}
+
+
+def zero_sums(names: tuple[str, ...]) -> dict[str, jnp.ndarray]:
+    """The statistics of no group: 0 for sums, +-inf for the extremes."""
+    zero = jnp.zeros((), jnp.float32)
+    return {name: jnp.asarray(_EXTREMES[name][1]) if name in _EXTREMES else zero for name in names}
+
+
+class Sampler:
+    """The base of the samplers (hierarchical.py, occupancy.py): defaults that the
+    implementations override where they differ."""
+
+    name: str = ""
+    # The names of group_loss's statistics, in the order they accumulate.
+    sums: tuple[str, ...] = ()
+    # Config fields that set how many samples a ray gets (a sweep's sample-budget axis).
+    budget_fields: frozenset[str] = frozenset()
+    # Whether --group_rays changes what is trained (each group has its own budget), and
+    # so may not change when a run resumes.
+    grouping_changes_training: bool = False
+    # Whether the sampler covers the grid's box (--grid_box) rather than [near, far].
+    covers_grid_box: bool = False
+    # The ways it packs a batch's samples (--compaction), where it has a choice.
+    compactions: tuple[str, ...] = ()
+    # Whether it is the paper's own sampler (whose rows the paper's tables hold).
+    in_the_paper: bool = False
+
+    # Parameters and state.
+
+    def network_names(self, config: Config) -> tuple[str, ...]:
+        """The networks of the parameter tree, in the order their keys are drawn."""
+        raise NotImplementedError
+
+    def init_params(self, key: jax.Array, config: Config) -> Params:
+        """The parameters at step 0: {name: one network's parameters}."""
+        return networks.init_networks(key, config.for_rendering(), self.network_names(config))
+
+    def init_state(self, config: Config) -> Any:
+        """The sampler's training state at step 0 (None when it keeps none)."""
+        return None
+
+    def updated_state(
+        self, state: Any, params: Params, step: jnp.ndarray, key: jax.Array, config: Config
+    ) -> Any:
+        """The state as step `step` trains with it (traced; key is the step's own)."""
+        return state
+
+    def state_stats(self, state: Any) -> dict[str, jnp.ndarray]:
+        """Statistics of the state, logged with the step's."""
+        return {}
+
+    # Training.
+
+    def samples_per_ray(self, config: Config) -> int:
+        """Network evaluations per ray a training batch is sized for (grouping, memory)."""
+        raise NotImplementedError
+
+    def group_size(self, batch: int, config: Config, num_devices: int = 1) -> int:
+        """Rays per group of a batch of `batch` rays (grouping.group_size)."""
+        return grouping.group_size(batch, config, self.samples_per_ray(config), num_devices)
+
+    def draws(self, key: jax.Array, batch: int, num_groups: int, config: Config) -> tuple:
+        """The step's randomness, drawn for the whole batch up front: (per_ray, a tree
+        of [batch, ...] arrays split into groups with the rays; per_group, a tree of
+        [num_groups, ...] arrays, one row per group; either may be None)."""
+        raise NotImplementedError
+
+    def group_loss(
+        self,
+        params: Params,
+        state: Any,
+        rays: Rays,
+        pixels: jnp.ndarray,
+        per_ray: Any,
+        per_group: Any,
+        config: Config,
+        batch: int,
+    ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
+        """One group's loss (differentiated; the group's share, summed over groups) and
+        its statistics {name in self.sums: scalar}. rays: [group]; pixels: [group, C]."""
+        raise NotImplementedError
+
+    def finish(
+        self, sums: dict[str, jnp.ndarray], grads: Params, batch: int
+    ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray], Params]:
+        """The batch's loss, statistics ({"mse", "mse_coarse", "acc", "acc_min",
+        "acc_max", ...}) and gradients from the summed group statistics and gradients."""
+        raise NotImplementedError
+
+    # Rendering.
+
+    def render_chunk(
+        self, params: Params, state: Any, rays: Rays, config: Config, mesh: Mesh | None
+    ) -> dict[str, jnp.ndarray]:
+        """A chunk of rays [chunk] rendered deterministically (traced inside jit):
+        {"rgb" [chunk, 3], "depth", "disparity", "acc" [chunk], and "samples" [chunk]
+        int32 where the evaluations differ from ray to ray}."""
+        raise NotImplementedError
+
+    def chunk_limits(self, budget: int, config: Config, num_devices: int) -> tuple[int, int]:
+        """(multiple, largest): render chunks are multiples of `multiple` rays, and at
+        most `largest` fit in `budget` bytes."""
+        raise NotImplementedError
+
+    def evaluations_per_ray(self, image: dict[str, np.ndarray], config: Config) -> np.ndarray:
+        """Network evaluations each ray of a rendered image cost (render_image's dict)."""
+        if "samples" in image:
+            return image["samples"]
+        return np.full(image["acc"].shape, self.samples_per_ray(config), np.int32)
+
+    def budget_point(self, values: dict, measured: float | None) -> tuple[float, str]:
+        """A run's place on a sample-budget axis: (evaluations per ray, its label), from
+        its config's values and the evaluations its evaluation measured (or None)."""
+        raise NotImplementedError
+
+    def budget_text(self, values: dict) -> str:
+        """A config's sample budget in a few characters, for tables."""
+        raise NotImplementedError
+
+    def step_evaluations_per_ray(self, stats: dict, config: Config) -> float:
+        """Network evaluations per ray of a train step, from its statistics."""
+        return float(stats["samples_per_ray"])
+
+    # What the apps ask.
+
+    def density_network(self, params: Params) -> Params:
+        """The parameters of the network whose density a mesh or a grid is read from."""
+        return params[self.network_names_of(params)[-1]]
+
+    def network_names_of(self, params: Params) -> tuple[str, ...]:
+        return tuple(name for name in ("coarse", "fine", "field") if name in params)
+
+    def render_time_fields(self, config: Config) -> dict[str, tuple[str, list[int]]]:
+        """Fields a viewer may change at render time without retraining: field ->
+        (label, values), the trained value among them."""
+        return {}
+
+    def view_config(self, config: Config) -> Config:
+        """The config a free camera renders with (e.g. bounds for cameras far away)."""
+        return config

@@ -1,0 +1,219 @@
+"""The paper's sampler: stratified samples through a coarse network, then importance
+samples from its weights through a fine one (Sec. 5.2), every ray the same count."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh
+
+from jaxnerf.config import Config
+from jaxnerf.nerf import encoding, grouping, networks, sampling, volume_rendering
+from jaxnerf.nerf.networks import Params, make_mlp, point_inputs, viewdir_inputs
+from jaxnerf.nerf.rays import Rays
+from jaxnerf.nerf.samplers.base import Sampler
+
+# Bytes each ray of a render chunk holds whatever the grouping: its inputs, its outputs
+# and their host copies.
+RAY_IO_BYTES = 4 * 32
+
+
+class RayNoise(NamedTuple):
+    """The random draws of one training forward pass over a batch of rays.
+
+    coarse_jitter: [batch, num_coarse] uniform in [0, 1), sample positions inside
+      the stratified bins.
+    fine_uniform: [batch, num_fine] uniform in [0, 1), the CDF values of the
+      importance samples (None without a fine network).
+    coarse_density: [batch, num_coarse] noise on the coarse raw density (None when
+      density_noise is 0).
+    fine_density: [batch, num_coarse + num_fine] noise on the fine raw density.
+
+    Drawing them for the whole batch up front makes a step's randomness independent
+    of how its rays are grouped.
+    """
+
+    coarse_jitter: jnp.ndarray
+    fine_uniform: jnp.ndarray | None
+    coarse_density: jnp.ndarray | None
+    fine_density: jnp.ndarray | None
+
+
+def draw_noise(key: jax.Array, batch: int, config: Config) -> RayNoise:
+    """The draws of a randomized forward pass over `batch` rays, from one key."""
+    jitter_key, coarse_key, fine_key, fine_density_key = jax.random.split(key, 4)
+    num_coarse, num_fine = config.num_coarse_samples, config.num_fine_samples
+    noisy = config.density_noise > 0
+
+    def normal(k: jax.Array, n: int) -> jnp.ndarray:
+        return config.density_noise * jax.random.normal(k, (batch, n))
+
+    has_fine = num_fine > 0
+    return RayNoise(
+        coarse_jitter=jax.random.uniform(jitter_key, (batch, num_coarse)),
+        fine_uniform=jax.random.uniform(fine_key, (batch, num_fine)) if has_fine else None,
+        coarse_density=normal(coarse_key, num_coarse) if noisy else None,
+        fine_density=normal(fine_density_key, num_coarse + num_fine)
+        if noisy and has_fine
+        else None,
+    )
+
+
+def _evaluate_field(
+    mlp: networks.NerfMLP | networks.HashMLP,
+    params: Params,
+    rays: Rays,
+    t_vals: jnp.ndarray,
+    density_noise: jnp.ndarray | None,
+    config: Config,
+) -> volume_rendering.RenderResult:
+    points = rays.origins[:, None, :] + t_vals[..., None] * rays.directions[:, None, :]
+    points_enc = point_inputs(points, config)
+    viewdirs_enc = None
+    if config.use_viewdirs:
+        viewdirs_enc = viewdir_inputs(rays.viewdirs, config)
+    raw_rgb, raw_density = mlp.apply({"params": params}, points_enc, viewdirs_enc)
+    density = volume_rendering.density_from_raw(raw_density, density_noise)
+    return volume_rendering.volume_render(
+        jax.nn.sigmoid(raw_rgb), density, t_vals, rays.directions, config.white_background
+    )
+
+
+def render_rays(
+    params: Params, rays: Rays, config: Config, noise: RayNoise | None = None
+) -> list[volume_rendering.RenderResult]:
+    """The coarse-to-fine forward pass of NeRF for a batch of rays.
+
+    params: {"coarse": ..., "fine": ...} (HIERARCHICAL.init_params).
+    rays: Rays with leading shape [batch].
+    noise: the draws of a training pass (draw_noise); None: the deterministic
+      samples of evaluation, without density noise.
+    Returns: [coarse result] or [coarse result, fine result].
+    """
+    mlp = make_mlp(config)
+    batch = rays.origins.shape[0]
+    noise = noise or RayNoise(None, None, None, None)
+    t_vals = sampling.stratified_samples(
+        noise.coarse_jitter, config.near, config.far, config.num_coarse_samples, batch,
+        config.lindisp,
+    )  # fmt: skip
+    coarse = _evaluate_field(mlp, params["coarse"], rays, t_vals, noise.coarse_density, config)
+    if config.num_fine_samples == 0:
+        return [coarse]
+    fine_t_vals = sampling.fine_samples(
+        noise.fine_uniform, t_vals, coarse.weights, config.num_fine_samples
+    )
+    fine = _evaluate_field(mlp, params["fine"], rays, fine_t_vals, noise.fine_density, config)
+    return [coarse, fine]
+
+
+def render_sample_bytes(config: Config) -> int:
+    """An upper estimate of the renderer's memory per sample (forward pass only): a
+    few activations of the widest layer and the encoded input (with the hash encoding,
+    the 8 corners' rows, weights and features of every level)."""
+    encoded = encoding.encoded_size(3, config.num_freqs_xyz, config.include_input)
+    if config.encoding == "hash":
+        encoded = 8 * config.hash_levels * (2 + config.hash_features_per_level)
+    return 4 * (4 * max(config.net_width, config.net_width_viewdirs) + 2 * encoded + 16)
+
+
+class Hierarchical(Sampler):
+    name = "hierarchical"
+    sums = ("loss", "sq_coarse", "sq_fine", "acc_sum", "acc_min", "acc_max")
+    budget_fields = frozenset({"num_coarse_samples", "num_fine_samples"})
+    in_the_paper = True
+
+    def network_names(self, config: Config) -> tuple[str, ...]:
+        return ("coarse", "fine") if config.num_fine_samples > 0 else ("coarse",)
+
+    def samples_per_ray(self, config: Config) -> int:
+        return config.num_coarse_samples + config.num_fine_samples
+
+    def evaluations_per_ray(self, image: dict[str, np.ndarray], config: Config) -> np.ndarray:
+        """The coarse network at its samples, then (with a fine pass) the fine network
+        at the coarse and the fine samples merged (sampling.fine_samples)."""
+        count = config.num_coarse_samples
+        if config.num_fine_samples > 0:
+            count = 2 * config.num_coarse_samples + config.num_fine_samples
+        return np.full(image["acc"].shape, count, np.int32)
+
+    def budget_point(self, values: dict, measured: float | None) -> tuple[float, str]:
+        coarse, fine = values["num_coarse_samples"], values["num_fine_samples"]
+        return coarse + fine, f"{coarse} + {fine}"
+
+    def budget_text(self, values: dict) -> str:
+        return f"{values['num_coarse_samples']}+{values['num_fine_samples']}"
+
+    def step_evaluations_per_ray(self, stats: dict, config: Config) -> float:
+        return float(self.evaluations_per_ray({"acc": np.zeros(1)}, config)[0])
+
+    def draws(self, key: jax.Array, batch: int, num_groups: int, config: Config) -> tuple:
+        return draw_noise(key, batch, config), None
+
+    def group_loss(
+        self, params: Params, state: Any, rays: Rays, pixels: jnp.ndarray, per_ray: RayNoise,
+        per_group: Any, config: Config, batch: int,
+    ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:  # fmt: skip
+        """The group's share of the batch loss (the sum of the coarse and fine MSE)."""
+        results = render_rays(params, rays, config, per_ray)
+        squared_errors = [jnp.sum((result.rgb - pixels) ** 2) for result in results]
+        acc = results[-1].acc
+        loss = sum(squared_errors) / (3 * batch)
+        return loss, {
+            "loss": loss,
+            "sq_coarse": squared_errors[0],
+            "sq_fine": squared_errors[-1],
+            "acc_sum": jnp.sum(acc),
+            "acc_min": jnp.min(acc),
+            "acc_max": jnp.max(acc),
+        }
+
+    def finish(self, sums: dict, grads: Params, batch: int) -> tuple:
+        stats = {
+            "mse_coarse": sums["sq_coarse"] / (3 * batch),
+            "mse": sums["sq_fine"] / (3 * batch),
+            "acc": sums["acc_sum"] / batch,
+            "acc_min": sums["acc_min"],
+            "acc_max": sums["acc_max"],
+        }
+        return sums["loss"], stats, grads
+
+    def render_chunk(
+        self, params: Params, state: Any, rays: Rays, config: Config, mesh: Mesh | None
+    ) -> dict[str, jnp.ndarray]:
+        num_devices = 1 if mesh is None else mesh.size
+        batch = rays.origins.shape[0]
+        num_groups = batch // self.group_size(batch, config, num_devices)
+
+        def render_group(group_rays: Rays) -> dict[str, jnp.ndarray]:
+            result = render_rays(params, group_rays, config)[-1]
+            return {"rgb": result.rgb, "depth": result.depth, "disparity": result.disparity,
+                    "acc": result.acc}  # fmt: skip
+
+        if num_groups == 1:
+            return render_group(rays)
+        # One group after another: its activations stay in cache.
+        groups = grouping.to_groups(rays, num_groups, mesh)
+        return grouping.from_groups(jax.lax.map(render_group, groups))
+
+    def chunk_limits(self, budget: int, config: Config, num_devices: int) -> tuple[int, int]:
+        samples = self.samples_per_ray(config)
+        group = self.group_size(grouping.MAX_AUTO_CHUNK, config, num_devices)
+        if group < grouping.MAX_AUTO_CHUNK:  # Grouped (CPU): one group's activations at a time.
+            return group, (budget - group * samples * render_sample_bytes(config)) // RAY_IO_BYTES
+        # The whole chunk at once: every ray holds its samples' activations.
+        return num_devices, budget // (samples * render_sample_bytes(config) + RAY_IO_BYTES)
+
+    def render_time_fields(self, config: Config) -> dict[str, tuple[str, list[int]]]:
+        coarse = sorted({config.num_coarse_samples, 16, 32, 64, 128})
+        choices = {"num_coarse_samples": ("Coarse samples", coarse)}
+        if config.num_fine_samples > 0:  # 0 shows the coarse network alone.
+            fine = sorted({config.num_fine_samples, 0, 32, 64, 128, 256})
+            choices["num_fine_samples"] = ("Fine samples", fine)
+        return choices
+
+
+HIERARCHICAL = Hierarchical()
