@@ -29,9 +29,11 @@ RESUME_RULES = ("refused", "safe")
 
 
 # The samplers --sampler names (jaxnerf/nerf/samplers/ holds them: a layout test keeps
-# the two lists the same), and those that train on random backgrounds.
-SAMPLER_NAMES = ("hierarchical", "occupancy")
+# the two lists the same), those that train on random backgrounds and those that
+# sample contracted space.
+SAMPLER_NAMES = ("hierarchical", "occupancy", "proposal")
 RANDOM_BACKGROUND_SAMPLERS = ("occupancy",)
+CONTRACTING_SAMPLERS = ("proposal",)
 
 
 def _field(
@@ -153,7 +155,47 @@ class Config:
         "hierarchical",
         "'hierarchical': the paper's coarse and fine networks on stratified and importance "
         "samples. 'occupancy': one network on uniform steps through an occupancy grid that "
-        "skips empty space (the num_*_samples flags are then unused).",
+        "skips empty space (the num_*_samples flags are then unused). 'proposal': small "
+        "proposal density networks place the samples of one network (mip-NeRF 360's, "
+        "nerfacto's), the proposal_* flags.",
+    )
+    # The proposal sampler (jaxnerf/nerf/samplers/proposal.py) and scene contraction.
+    proposal_levels: int = _field(
+        1, "Proposal sampler: proposal networks, one after the other (1 or 2).", minimum=1
+    )
+    proposal_samples: int = _field(
+        64, "Proposal sampler: samples each proposal network is evaluated at.", minimum=1
+    )
+    final_samples: int = _field(
+        32, "Proposal sampler: samples the final network is evaluated at.", minimum=1
+    )
+    background_far: float = _field(
+        0.0,
+        "Proposal sampler: the farthest distance sampled. Above --far, the samples cover "
+        "[near, far] linearly and (far, background_far] linearly in disparity, each half "
+        "of the first proposal's samples (a background far behind the object); 0: only "
+        "[near, far].",
+    )
+    scene_contraction: bool = _field(
+        False,
+        "Contract space beyond --contraction_radius into a ball of radius 2 before the "
+        "network sees a point (mip-NeRF 360): a background at any distance fits the hash "
+        "encoding, whose box becomes [-2, 2]^3. Needs --sampler=proposal.",
+    )
+    contraction_radius: float = _field(
+        2.0, "Scene contraction: the world radius left as it is (mapped to the unit ball)."
+    )
+    interlevel_loss_weight: float = _field(
+        1.0,
+        "Proposal sampler: weight of mip-NeRF 360's interlevel loss, which trains the "
+        "proposal networks to bound the final network's weights.",
+        train_step_only=True,
+    )
+    distortion_loss_weight: float = _field(
+        0.0,
+        "Proposal sampler: weight of mip-NeRF 360's distortion loss on the final weights "
+        "(0: none; nerfacto uses 0.002).",
+        train_step_only=True,
     )
     grid_resolution: int = _field(128, "Occupancy grid cells per side of the box.", minimum=1)
     grid_box: str = _field(
@@ -644,6 +686,22 @@ class Config:
                 f"--random_background needs a sampler that composites on it: "
                 f"{', '.join(RANDOM_BACKGROUND_SAMPLERS)}."
             )
+        if self.scene_contraction and self.sampler not in CONTRACTING_SAMPLERS:
+            raise ConfigError(
+                "--scene_contraction needs --sampler=proposal (the occupancy grid and the "
+                "hierarchical sampler's linear samples cover a bounded box)."
+            )
+        if self.proposal_levels > 2:
+            raise ConfigError(f"--proposal_levels must be 1 or 2, got {self.proposal_levels}.")
+        if self.background_far and self.background_far <= self.far:
+            raise ConfigError(
+                f"--background_far={self.background_far:g} must exceed --far={self.far:g} "
+                "(or be 0: no background beyond --far)."
+            )
+        if self.contraction_radius <= 0:
+            raise ConfigError(
+                f"--contraction_radius must be positive, got {self.contraction_radius}."
+            )
         if not 0 <= self.grid_decay <= 1:
             raise ConfigError(f"--grid_decay must be in [0, 1], got {self.grid_decay}.")
         if not 0 < self.grid_threshold < 1:
@@ -688,6 +746,8 @@ class Config:
         """The occupancy grid's box as ((x0, y0, z0), (x1, y1, z1)), from --grid_box."""
         text = self.grid_box.strip()
         if not text:
+            if self.scene_contraction:  # Everything contracts into the ball of radius 2.
+                return (-2.0, -2.0, -2.0), (2.0, 2.0, 2.0)
             if self.use_ndc:
                 # Rays of the other cameras cross NDC x, y up to about +-1.45 (fern).
                 return (-1.5, -1.5, -1.0), (1.5, 1.5, 1.0)

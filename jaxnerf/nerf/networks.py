@@ -254,6 +254,32 @@ class HashMLP(nn.Module):
         return raw_rgb.reshape(batch, num_samples, 3), raw_density
 
 
+class DensityMLP(nn.Module):
+    """A small density field: hash-encoded points, one ReLU layer of `width`, the raw
+    density (the proposal sampler's proposal networks, mip-NeRF 360's and nerfacto's).
+
+    The table is the parameter "hash_table" [entries, F], as HashMLP's (so that it gets
+    the hash tables' Adam); points outside grid.box have OUTSIDE_RAW_DENSITY.
+    """
+
+    grid: hash_encoding.HashGrid
+    width: int = 16
+
+    @nn.compact
+    def __call__(self, points: jnp.ndarray) -> jnp.ndarray:
+        """points: [batch, num_samples, 3] float32. Returns: [batch, num_samples] raw
+        density (before the ReLU)."""
+        grid = self.grid
+        table = self.param(
+            "hash_table", hash_table_init, (grid.num_entries, grid.features_per_level)
+        )
+        batch, num_samples, _ = points.shape
+        features = hash_encoding.hash_encoding(points.reshape(-1, 3), table, grid)
+        x = nn.relu(Dense(self.width, name="density_0")(features))
+        raw = Dense(1, name="density_1")(x)[:, 0].reshape(batch, num_samples)
+        return jnp.where(hash_encoding.inside_box(points, grid.box), raw, OUTSIDE_RAW_DENSITY)
+
+
 def hash_grid(config: Config) -> hash_encoding.HashGrid:
     """The hash encoding's layout from the hash_* flags, over config.grid_bounds."""
     return hash_encoding.make_grid(
@@ -341,10 +367,10 @@ def init_networks(key: jax.Array, config: Config, names: tuple[str, ...]) -> Par
     # Flax's init only for the shapes (traced, never run); the values in one draw.
     shapes = jax.eval_shape(mlp.init, key, points, dirs)["params"]
     keys = jax.random.split(key)
-    return {name: _network_params(keys[i], shapes) for i, name in enumerate(names)}
+    return {name: network_params(keys[i], shapes) for i, name in enumerate(names)}
 
 
-def _network_params(key: jax.Array, shapes: Any) -> Params:
+def network_params(key: jax.Array, shapes: Any) -> Params:
     """glorot_uniform_params, and a hash table (HashMLP's) drawn as hash_table_init."""
     if "hash_table" not in shapes:
         return glorot_uniform_params(key, shapes)

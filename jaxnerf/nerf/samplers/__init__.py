@@ -13,8 +13,11 @@ from jaxnerf.nerf.networks import Params
 from jaxnerf.nerf.samplers.base import Sampler
 from jaxnerf.nerf.samplers.hierarchical import HIERARCHICAL
 from jaxnerf.nerf.samplers.occupancy import OCCUPANCY
+from jaxnerf.nerf.samplers.proposal import PROPOSAL
 
-SAMPLERS: dict[str, Sampler] = {sampler.name: sampler for sampler in (HIERARCHICAL, OCCUPANCY)}
+SAMPLERS: dict[str, Sampler] = {
+    sampler.name: sampler for sampler in (HIERARCHICAL, OCCUPANCY, PROPOSAL)
+}
 
 
 def sampler_named(name: str) -> Sampler:

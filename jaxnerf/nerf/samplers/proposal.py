@@ -1,0 +1,290 @@
+"""The proposal sampler (mip-NeRF 360, Barron et al. 2022; nerfstudio's nerfacto): one or
+two small proposal density networks place the samples of the final network.
+
+Along each ray the samples live in a normalised coordinate s in [0, 1] (spacing_to_t):
+linear in distance over [near, far] and, with --background_far, linear in disparity
+beyond it, so that a background at any distance is sampled. The first proposal network
+is evaluated on evenly spaced intervals of s (jittered in training); its weights are a
+histogram over s, from which the next intervals are drawn by inverse transform
+(sampling.sample_pdf), and so on to the final network's intervals. The proposal
+networks learn from the interlevel loss alone (their histogram must bound the final
+network's weights on every interval), the final network from the photometric loss
+(and, optionally, the distortion loss). Every shape is static.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh
+
+from jaxnerf.config import Config
+from jaxnerf.nerf import contraction, grouping, hash_encoding, networks, sampling
+from jaxnerf.nerf.networks import Params, make_mlp, viewdir_inputs
+from jaxnerf.nerf.rays import Rays
+from jaxnerf.nerf.samplers.base import Sampler
+from jaxnerf.nerf.samplers.hierarchical import RAY_IO_BYTES, render_sample_bytes
+
+# The proposal networks' hash encodings (nerfacto's proposal fields): 5 levels of 2
+# features, tables of 2^14 rows, 16 to PROPOSAL_FINEST[level] cells a side, and one
+# ReLU layer of 16.
+PROPOSAL_LEVELS = 5
+PROPOSAL_LOG2_TABLE = 14
+PROPOSAL_FINEST = (128, 256)
+PROPOSAL_WIDTH = 16
+# Keeps the interlevel loss finite where the final weight is 0.
+_EPS = 1e-7
+
+
+def spacing_to_t(s: jnp.ndarray, config: Config) -> jnp.ndarray:
+    """Distances along the ray of normalised positions s [...] in [0, 1].
+
+    Without a background (background_far 0): near + s (far - near). With one: the
+    first half of s covers [near, far] linearly, the second (far, background_far]
+    linearly in disparity (1 / t).
+    """
+    near, far, back = config.near, config.far, config.background_far
+    if back <= 0:
+        return near + s * (far - near)
+    linear = near + 2.0 * s * (far - near)
+    u = jnp.clip(2.0 * s - 1.0, 0.0, 1.0)
+    disparity = 1.0 / ((1.0 - u) / far + u / back)
+    return jnp.where(s < 0.5, linear, disparity)
+
+
+def _field_points(rays: Rays, t: jnp.ndarray, config: Config) -> jnp.ndarray:
+    """Points [batch, n, 3] at distances t [batch, n], contracted when the config says."""
+    points = rays.origins[:, None, :] + t[..., None] * rays.directions[:, None, :]
+    if config.scene_contraction:
+        points = contraction.contract(points, config.contraction_radius)
+    return points
+
+
+def interval_weights(density: jnp.ndarray, t_edges: jnp.ndarray, rays: Rays) -> jnp.ndarray:
+    """w_i = T_i (1 - exp(-sigma_i delta_i)) of intervals [batch, n] between edges
+    [batch, n + 1] (distances), with densities [batch, n]."""
+    deltas = (t_edges[:, 1:] - t_edges[:, :-1]) * jnp.linalg.norm(rays.directions, axis=-1)[:, None]
+    optical_depth = density * deltas
+    before = jnp.concatenate(
+        [jnp.zeros_like(optical_depth[:, :1]), jnp.cumsum(optical_depth[:, :-1], axis=-1)], -1
+    )
+    return (1.0 - jnp.exp(-optical_depth)) * jnp.exp(-before)
+
+
+def interlevel_loss(
+    s_edges: jnp.ndarray, weights: jnp.ndarray, proposal_edges: jnp.ndarray,
+    proposal_weights: jnp.ndarray,
+) -> jnp.ndarray:  # fmt: skip
+    """mip-NeRF 360's interlevel loss per ray [batch]: on each final interval, how far
+    its weight exceeds the proposal's mass on the intervals that overlap it,
+    sum_i max(0, w_i - bound_i)^2 / w_i (the final weights held constant).
+
+    s_edges [batch, n + 1], weights [batch, n]: the final network's; proposal_edges
+    [batch, m + 1], proposal_weights [batch, m]: a proposal's, on the same s axis.
+    """
+    weights = jax.lax.stop_gradient(weights)
+    mass = jnp.concatenate(
+        [jnp.zeros_like(proposal_weights[:, :1]), jnp.cumsum(proposal_weights, axis=-1)], -1
+    )
+    search = jax.vmap(jnp.searchsorted, in_axes=(0, 0, None))
+    last = proposal_edges.shape[-1] - 1
+    # Proposal intervals j overlapping [s_i, s_i+1]: from the one holding s_i to the one
+    # holding s_i+1.
+    lo = jnp.clip(search(proposal_edges, s_edges[:, :-1], "right") - 1, 0, last)
+    hi = jnp.clip(search(proposal_edges, s_edges[:, 1:], "left"), 0, last)
+    bound = jnp.take_along_axis(mass, hi, -1) - jnp.take_along_axis(mass, lo, -1)
+    return jnp.sum(jnp.maximum(0.0, weights - bound) ** 2 / (weights + _EPS), axis=-1)
+
+
+def distortion_loss(s_edges: jnp.ndarray, weights: jnp.ndarray) -> jnp.ndarray:
+    """mip-NeRF 360's distortion loss per ray [batch], in linear time:
+    sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 (s_i+1 - s_i), m the intervals' midpoints."""
+    mids = 0.5 * (s_edges[:, 1:] + s_edges[:, :-1])
+    widths = s_edges[:, 1:] - s_edges[:, :-1]
+    before = jnp.cumsum(weights, axis=-1) - weights
+    before_mid = jnp.cumsum(weights * mids, axis=-1) - weights * mids
+    pairs = 2.0 * jnp.sum(weights * (mids * before - before_mid), axis=-1)
+    return pairs + jnp.sum(weights**2 * widths, axis=-1) / 3.0
+
+
+def _proposal_mlp(level: int, config: Config) -> networks.DensityMLP:
+    """Proposal network `level` over the scene's box (config.grid_bounds: [-2, 2]^3 with
+    scene contraction)."""
+    grid = hash_encoding.make_grid(
+        PROPOSAL_LEVELS, 2, PROPOSAL_LOG2_TABLE, 16, PROPOSAL_FINEST[level], config.grid_bounds
+    )
+    return networks.DensityMLP(grid, PROPOSAL_WIDTH)
+
+
+def _uniforms(key: jax.Array, batch: int, config: Config) -> tuple:
+    """(jitter [batch], (CDF values [batch, n_l + 1] for each resampling)); stratified."""
+    keys = jax.random.split(key, config.proposal_levels + 1)
+    jitter = jax.random.uniform(keys[0], (batch,))
+    counts = [config.proposal_samples] * (config.proposal_levels - 1) + [config.final_samples]
+    uniforms = []
+    for k, n in zip(keys[1:], counts, strict=True):
+        u = (jnp.arange(n + 1) + jax.random.uniform(k, (batch, n + 1))) / (n + 1)
+        uniforms.append(u)
+    return jitter, tuple(uniforms)
+
+
+def _first_edges(batch: int, jitter: jnp.ndarray | None, count: int) -> jnp.ndarray:
+    """[batch, count + 1] evenly spaced s edges, the inner ones shifted by one jitter a ray."""
+    edges = jnp.broadcast_to(jnp.linspace(0.0, 1.0, count + 1), (batch, count + 1))
+    if jitter is None:
+        return edges
+    inner = edges[:, 1:-1] + (jitter[:, None] - 0.5) / count
+    return jnp.concatenate([edges[:, :1], inner, edges[:, -1:]], axis=-1)
+
+
+def forward(
+    params: Params, rays: Rays, config: Config, draws: tuple | None = None
+) -> tuple[list, dict[str, jnp.ndarray]]:
+    """The proposal levels, then the final network, over rays [batch].
+
+    draws: _uniforms' (training); None: the deterministic intervals of evaluation.
+    Returns: ([(s_edges, weights) of each proposal], the final pass: {"s_edges",
+      "weights", "rgb" [batch, 3], "acc", "depth", "disparity" [batch]}).
+    """
+    batch = rays.origins.shape[0]
+    jitter, uniforms = draws if draws is not None else (None, (None,) * config.proposal_levels)
+    s_edges = _first_edges(batch, jitter, config.proposal_samples)
+    proposals = []
+    for level in range(config.proposal_levels):
+        t_edges = spacing_to_t(s_edges, config)
+        mids = 0.5 * (t_edges[:, 1:] + t_edges[:, :-1])
+        raw = _proposal_mlp(level, config).apply(
+            {"params": params[f"proposal_{level}"]}, _field_points(rays, mids, config)
+        )
+        weights = interval_weights(jax.nn.relu(raw), t_edges, rays)
+        proposals.append((s_edges, weights))
+        last = level == config.proposal_levels - 1
+        count = config.final_samples if last else config.proposal_samples
+        # sample_pdf passes no gradient to the histogram: the samples' places are fixed.
+        held = jax.lax.stop_gradient(weights)
+        s_edges = sampling.sample_pdf(uniforms[level], s_edges, held, count + 1)
+        s_edges = jax.lax.stop_gradient(jnp.sort(s_edges, axis=-1))
+    t_edges = spacing_to_t(s_edges, config)
+    mids = 0.5 * (t_edges[:, 1:] + t_edges[:, :-1])
+    viewdirs_enc = viewdir_inputs(rays.viewdirs, config) if config.use_viewdirs else None
+    points = networks.point_inputs(_field_points(rays, mids, config), config)
+    raw_rgb, raw_density = make_mlp(config).apply({"params": params["field"]}, points, viewdirs_enc)
+    weights = interval_weights(jax.nn.relu(raw_density), t_edges, rays)
+    acc = jnp.sum(weights, axis=-1)
+    rgb = jnp.sum(weights[..., None] * jax.nn.sigmoid(raw_rgb), axis=-2)
+    if config.white_background:
+        rgb = rgb + (1.0 - acc[:, None])
+    depth = jnp.sum(weights * mids, axis=-1) / jnp.maximum(acc, 1e-10)
+    depth = jnp.clip(depth, t_edges[:, 0], t_edges[:, -1])
+    final = {"s_edges": s_edges, "weights": weights, "rgb": rgb, "acc": acc, "depth": depth,
+             "disparity": 1.0 / jnp.maximum(depth, 1e-10)}  # fmt: skip
+    return proposals, final
+
+
+class ProposalSampler(Sampler):
+    name = "proposal"
+    sums = ("loss", "squared_error", "interlevel", "distortion", "acc_sum", "acc_min",
+            "acc_max")  # fmt: skip
+    budget_fields = frozenset({"proposal_samples", "final_samples", "proposal_levels"})
+
+    def network_names(self, config: Config) -> tuple[str, ...]:
+        return ("field", *(f"proposal_{level}" for level in range(config.proposal_levels)))
+
+    def init_params(self, key: jax.Array, config: Config) -> Params:
+        config = config.for_rendering()
+        field_key, *proposal_keys = jax.random.split(key, 1 + config.proposal_levels)
+        params = networks.init_networks(field_key, config, ("field",))
+        for level, level_key in enumerate(proposal_keys):
+            mlp = _proposal_mlp(level, config)
+            shapes = jax.eval_shape(mlp.init, level_key, jnp.zeros((1, 1, 3)))["params"]
+            params[f"proposal_{level}"] = networks.network_params(level_key, shapes)
+        return params
+
+    def samples_per_ray(self, config: Config) -> int:
+        return config.proposal_levels * config.proposal_samples + config.final_samples
+
+    def draws(self, key: jax.Array, batch: int, num_groups: int, config: Config) -> tuple:
+        return _uniforms(key, batch, config), None
+
+    def group_loss(
+        self, params: Params, state: Any, rays: Rays, pixels: jnp.ndarray, per_ray: tuple,
+        per_group: Any, config: Config, batch: int,
+    ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:  # fmt: skip
+        """The group's share of the batch loss: its squared error over 3 batch, plus
+        the interlevel loss (and the distortion loss) over the batch's rays."""
+        proposals, final = forward(params, rays, config, per_ray)
+        squared_error = jnp.sum((final["rgb"] - pixels[:, :3]) ** 2)
+        interlevel = sum(
+            jnp.sum(interlevel_loss(final["s_edges"], final["weights"], edges, weights))
+            for edges, weights in proposals
+        )
+        distortion = jnp.zeros(())
+        if config.distortion_loss_weight > 0:
+            distortion = jnp.sum(distortion_loss(final["s_edges"], final["weights"]))
+        loss = (
+            squared_error / 3.0
+            + config.interlevel_loss_weight * interlevel
+            + config.distortion_loss_weight * distortion
+        ) / batch
+        acc = final["acc"]
+        return loss, {
+            "loss": loss, "squared_error": squared_error, "interlevel": interlevel,
+            "distortion": distortion, "acc_sum": jnp.sum(acc), "acc_min": jnp.min(acc),
+            "acc_max": jnp.max(acc),
+        }  # fmt: skip
+
+    def finish(self, sums: dict, grads: Params, batch: int) -> tuple:
+        mse = sums["squared_error"] / (3 * batch)
+        stats = {
+            "mse_coarse": mse, "mse": mse, "acc": sums["acc_sum"] / batch,
+            "acc_min": sums["acc_min"], "acc_max": sums["acc_max"],
+            "interlevel_loss": sums["interlevel"] / batch,
+            "distortion_loss": sums["distortion"] / batch,
+        }  # fmt: skip
+        return sums["loss"], stats, grads
+
+    def render_chunk(
+        self, params: Params, state: Any, rays: Rays, config: Config, mesh: Mesh | None
+    ) -> dict[str, jnp.ndarray]:
+        num_devices = 1 if mesh is None else mesh.size
+        batch = rays.origins.shape[0]
+        num_groups = batch // self.group_size(batch, config, num_devices)
+
+        def render_group(group_rays: Rays) -> dict[str, jnp.ndarray]:
+            _, final = forward(params, group_rays, config)
+            return {name: final[name] for name in ("rgb", "depth", "disparity", "acc")}
+
+        if num_groups == 1:
+            return render_group(rays)
+        groups = grouping.to_groups(rays, num_groups, mesh)
+        return grouping.from_groups(jax.lax.map(render_group, groups))
+
+    def chunk_limits(self, budget: int, config: Config, num_devices: int) -> tuple[int, int]:
+        samples = self.samples_per_ray(config)
+        group = self.group_size(grouping.MAX_AUTO_CHUNK, config, num_devices)
+        if group < grouping.MAX_AUTO_CHUNK:
+            return group, (budget - group * samples * render_sample_bytes(config)) // RAY_IO_BYTES
+        return num_devices, budget // (samples * render_sample_bytes(config) + RAY_IO_BYTES)
+
+    def evaluations_per_ray(self, image: dict[str, np.ndarray], config: Config) -> np.ndarray:
+        return np.full(image["acc"].shape, self.samples_per_ray(config), np.int32)
+
+    def step_evaluations_per_ray(self, stats: dict, config: Config) -> float:
+        return float(self.samples_per_ray(config))
+
+    def budget_point(self, values: dict, measured: float | None) -> tuple[float, str]:
+        levels, samples, final = (values["proposal_levels"], values["proposal_samples"],
+                                  values["final_samples"])  # fmt: skip
+        return levels * samples + final, f"{levels}x{samples} + {final}"
+
+    def budget_text(self, values: dict) -> str:
+        return self.budget_point(values, None)[1]
+
+    def density_network(self, params: Params) -> Params:
+        return params["field"]
+
+
+PROPOSAL = ProposalSampler()

@@ -1,0 +1,134 @@
+"""The proposal sampler and scene contraction against closed forms and brute force."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnerf.config import Config
+from jaxnerf.errors import ConfigError
+from jaxnerf.nerf import contraction, model
+from jaxnerf.nerf.rays import Rays, unit_vectors
+from jaxnerf.nerf.samplers import proposal, sampler_for
+from jaxnerf.training import train_step
+
+TINY = Config(
+    sampler="proposal", encoding="hash", batch_size=64, proposal_samples=12, final_samples=6,
+    hash_levels=2, hash_log2_table_size=8, hash_finest_resolution=32, scene_contraction=True,
+    background_far=50.0, max_steps=40, lr_warmup_steps=2, group_rays=32,
+).validate().for_compile()  # fmt: skip
+
+
+def _rays(count: int, seed: int = 0) -> Rays:
+    rng = np.random.default_rng(seed)
+    origins = rng.normal(size=(count, 3))
+    origins = jnp.asarray(4.0 * origins / np.linalg.norm(origins, axis=-1, keepdims=True))
+    directions = jnp.asarray(-origins / 4.0 + 0.2 * rng.normal(size=(count, 3)), jnp.float32)
+    return Rays(origins.astype(jnp.float32), directions, unit_vectors(directions))
+
+
+def test_contraction_keeps_the_ball_and_squeezes_the_rest_below_radius_two():
+    rng = np.random.default_rng(0)
+    directions = rng.normal(size=(200, 3))
+    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
+    distances = np.exp(rng.uniform(np.log(0.01), np.log(1e6), size=(200, 1)))
+    points = directions * distances
+    out = np.asarray(contraction.contract(jnp.asarray(points, jnp.float32), 3.0))
+    norms = np.linalg.norm(out, axis=-1)
+    x = distances[:, 0] / 3.0
+    want = np.where(x <= 1, x, 2 - 1 / np.maximum(x, 1))
+    np.testing.assert_allclose(norms, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out / norms[:, None], directions, atol=1e-5)  # Same direction.
+    assert norms.max() < contraction.CONTRACTED_RADIUS
+
+
+def test_the_spacing_covers_near_to_far_linearly_then_disparity_to_the_background():
+    cfg = dataclasses.replace(TINY, near=1.0, far=6.0, background_far=1000.0)
+    s = jnp.linspace(0.0, 1.0, 101)
+    t = np.asarray(proposal.spacing_to_t(s, cfg))
+    assert t[0] == pytest.approx(1.0) and t[50] == pytest.approx(6.0)
+    assert t[-1] == pytest.approx(1000.0, rel=1e-4) and np.all(np.diff(t) > 0)
+    np.testing.assert_allclose(t[:51], 1.0 + 10.0 * np.asarray(s[:51]), rtol=1e-6)
+    u = 2 * np.asarray(s[50:]) - 1  # Linear in disparity beyond far.
+    np.testing.assert_allclose(1 / t[50:], (1 - u) / 6.0 + u / 1000.0, rtol=1e-5)
+    bounded = dataclasses.replace(cfg, background_far=0.0)
+    np.testing.assert_allclose(proposal.spacing_to_t(s, bounded), 1.0 + 5.0 * s, rtol=1e-6)
+
+
+def test_interval_weights_of_a_constant_slab_match_the_closed_form():
+    # Density 0.7 between t = 2 and 3 and nothing elsewhere, rays of length 2: the light
+    # absorbed is 1 - exp(-0.7 * 1 * 2), and it is absorbed in the slab alone.
+    edges = jnp.asarray([np.linspace(0.0, 5.0, 51)], jnp.float32)
+    mids = 0.5 * (edges[:, 1:] + edges[:, :-1])
+    density = jnp.where((mids > 2) & (mids < 3), 0.7, 0.0)
+    rays = Rays(jnp.zeros((1, 3)), jnp.asarray([[0.0, 0.0, 2.0]]), jnp.asarray([[0.0, 0.0, 1.0]]))
+    weights = proposal.interval_weights(density, edges, rays)
+    assert float(jnp.sum(weights)) == pytest.approx(1 - np.exp(-1.4), rel=1e-5)
+    assert float(jnp.sum(jnp.where(density > 0, 0.0, weights))) == 0.0
+
+
+def _brute_interlevel(s, w, ps, pw):
+    total = 0.0
+    for i in range(len(w)):
+        overlap = [j for j in range(len(pw)) if ps[j] < s[i + 1] and ps[j + 1] > s[i]]
+        bound = sum(pw[j] for j in overlap)
+        total += max(0.0, w[i] - bound) ** 2 / (w[i] + 1e-7)
+    return total
+
+
+def test_interlevel_loss_is_the_overlap_bound_of_brute_force():
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        s = np.sort(np.concatenate([[0.0, 1.0], rng.uniform(size=7)]))
+        ps = np.sort(np.concatenate([[0.0, 1.0], rng.uniform(size=5)]))
+        w, pw = rng.dirichlet(np.ones(8)) * 0.9, rng.dirichlet(np.ones(6)) * 0.8
+        got = proposal.interlevel_loss(*(jnp.asarray(a[None], jnp.float32) for a in (s, w, ps, pw)))
+        assert float(got[0]) == pytest.approx(_brute_interlevel(s, w, ps, pw), rel=1e-4, abs=1e-7)
+    # A proposal equal to the final histogram bounds it everywhere: no loss.
+    same = proposal.interlevel_loss(*(jnp.asarray(a[None], jnp.float32) for a in (s, w, s, w)))
+    assert float(same[0]) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_distortion_loss_is_the_double_sum_of_its_definition():
+    rng = np.random.default_rng(2)
+    s = np.sort(np.concatenate([[0.0, 1.0], rng.uniform(size=9)]))
+    w = rng.dirichlet(np.ones(10)) * 0.95
+    mids, widths = 0.5 * (s[1:] + s[:-1]), np.diff(s)
+    want = np.sum(w[:, None] * w[None, :] * np.abs(mids[:, None] - mids[None, :]))
+    want += np.sum(w**2 * widths) / 3
+    got = proposal.distortion_loss(
+        jnp.asarray(s[None], jnp.float32), jnp.asarray(w[None], jnp.float32)
+    )
+    assert float(got[0]) == pytest.approx(want, rel=1e-5)
+
+
+def test_the_proposal_sampler_trains_and_renders_the_same_in_any_chunk():
+    rays = _rays(512)
+    pixels = jnp.full((512, 3), 0.3, jnp.float32)  # A grey world: the model must fill it.
+    state = train_step.init_state(TINY)
+    assert set(state.params) == {"field", "proposal_0"} and state.sampler_state is None
+    losses = []
+    for _ in range(30):
+        state, stats = train_step.train_step(state, rays, pixels, TINY)
+        losses.append(float(stats["loss"]))
+    assert np.isfinite(losses).all() and losses[-1] < 0.5 * losses[0]
+    assert 0.0 <= float(stats["interlevel_loss"]) < 0.1
+    view = jax.tree.map(lambda x: x[:48], rays)
+    whole = model.render_image(state.model, view, TINY, 48)
+    pieces = model.render_image(state.model, view, TINY, 16)
+    for name in ("rgb", "depth", "acc"):
+        np.testing.assert_allclose(whole[name], pieces[name], rtol=1e-5, atol=1e-6)
+    assert float(whole["acc"].mean()) > 0.5  # It learned to fill the rays.
+    evaluations = sampler_for(TINY).evaluations_per_ray(whole, TINY)
+    assert np.all(evaluations == 12 + 6)
+
+
+def test_contraction_is_refused_without_the_proposal_sampler():
+    with pytest.raises(ConfigError, match="--scene_contraction needs --sampler=proposal"):
+        Config(scene_contraction=True).validate()
+    with pytest.raises(ConfigError, match="--background_far"):
+        Config(sampler="proposal", background_far=3.0).validate()
