@@ -17,7 +17,7 @@ APPS = {
     "experiments.benchmark", "experiments.sweep", "experiments.paper_table",
     "experiments.findings", "experiments.capture_check",
     "experiments.viewer_overhead", "experiments.views_picture", "experiments.spiral_picture",
-    "experiments.ray_cluster", "experiments.device_memory",
+    "experiments.ray_cluster", "experiments.device_memory", "experiments.backdrop_scene",
 }
 # What each part of the package may import besides itself, from the ground up (the apps,
 # at the top, may import any part). The ground: errors, then config, then devices.

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxnerf.config import Config
-from jaxnerf.nerf import encoding, hash_encoding
+from jaxnerf.nerf import contraction, encoding, hash_encoding
 
 Params = Any
 
@@ -318,7 +318,10 @@ def viewdir_inputs(viewdirs: jnp.ndarray, config: Config) -> jnp.ndarray:
 def point_inputs(points: jnp.ndarray, config: Config) -> jnp.ndarray:
     """What the network (make_mlp) takes for points [..., 3] float32: their positional
     encoding [..., dx], or with --encoding=hash the points themselves (HashMLP holds
-    the table and encodes them)."""
+    the table and encodes them); with --scene_contraction, of the contracted points
+    (contraction.contract), so that every query of the field sees the space it learned."""
+    if config.scene_contraction:
+        points = contraction.contract(points, config.contraction_radius)
     if config.encoding == "hash":
         return points
     return encoding.positional_encoding(points, config.num_freqs_xyz, config.include_input)

@@ -4,8 +4,10 @@ The camera looks down its -z axis with +y up and +x right; a camera-to-world mat
 holds those axes as its first three columns and the camera position as the fourth.
 """
 
+import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 
@@ -97,3 +99,25 @@ def ndc_rays(rays: Rays, height: int, width: int, focal: float, near: float = 1.
         [scale_x * (dx / dz - ox / oz), scale_y * (dy / dz - oy / oz), -2.0 * near / oz], -1
     )
     return Rays(ndc_origins, ndc_directions, rays.viewdirs)
+
+
+# One program per image size: run op by op, ray generation and the NDC warp compile a
+# dozen small programs for each new size (seconds on a CPU), far slower than one.
+@functools.partial(jax.jit, static_argnums=(0, 1, 4, 5))
+def camera_rays(
+    height: int,
+    width: int,
+    focal: float,
+    camera_to_world: jnp.ndarray,
+    pixel_centers: bool,
+    ndc_size: tuple[int, int] | None,
+    ndc_focal: float | None = None,
+) -> Rays:
+    """The rays of one camera as the model sees them: generate_rays, then for NDC runs
+    ndc_rays with the intrinsics NDC was defined by (ndc_size (height, width) and
+    ndc_focal: the training cameras', whatever the camera's own; None: world rays).
+    Returns: Rays with leading shape [height, width]."""
+    rays = generate_rays(height, width, focal, camera_to_world, pixel_centers)
+    if ndc_size is None:
+        return rays
+    return ndc_rays(rays, *ndc_size, ndc_focal)

@@ -7,8 +7,6 @@ every file they read (jaxnerf/scenes/reading.py); this module reads no file itse
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import numpy as np
 
@@ -133,19 +131,8 @@ def camera_rays(
 
     pose: [3, 4] or [4, 4] camera-to-world. Returns Rays with leading shape [H, W].
     """
-    return _camera_rays(height, width, focal, pose, config.pixel_centers, config.use_ndc)
-
-
-# One program per image size: run op by op, the NDC warp compiles a dozen small
-# programs for each new size and runs them one by one, far slower than one program.
-@functools.partial(jax.jit, static_argnums=(0, 1, 4, 5))
-def _camera_rays(
-    height: int, width: int, focal: float, pose: np.ndarray, pixel_centers: bool, ndc: bool
-) -> rays_lib.Rays:
-    rays = rays_lib.generate_rays(height, width, focal, pose, pixel_centers)
-    if ndc:
-        rays = rays_lib.ndc_rays(rays, height, width, focal)
-    return rays
+    ndc_size = (height, width) if config.use_ndc else None
+    return rays_lib.camera_rays(height, width, focal, pose, config.pixel_centers, ndc_size, focal)
 
 
 def split_rays(split: SceneSplit, config: Config) -> tuple[rays_lib.Rays, np.ndarray]:

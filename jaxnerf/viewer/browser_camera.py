@@ -11,11 +11,9 @@ Pure functions (numpy, and jaxnerf.nerf.rays for the rays); jaxnerf/viewer/live_
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import NamedTuple
 
-import jax
 import numpy as np
 
 from jaxnerf.config import Config
@@ -131,16 +129,11 @@ def frame_rays(
     height, width = frame_size(rows, camera.aspect)
     pose = camera_to_world(camera).astype(np.float32)
     focal = np.float32(focal_from_fov(camera.fov, height))
-    ndc = training if config.use_ndc else None
-    return _frame_rays(height, width, focal, pose, config.pixel_centers, ndc)
-
-
-@functools.partial(jax.jit, static_argnums=(0, 1, 4, 5))
-def _frame_rays(height, width, focal, pose, pixel_centers, ndc):
-    # Jitted: op by op, jax compiles every operation anew for each frame size (seconds
-    # on a CPU whenever the canvas or the resolution changes); jitted, once per size.
-    rays = rays_lib.generate_rays(height, width, focal, pose, pixel_centers)
-    return rays if ndc is None else rays_lib.ndc_rays(rays, *ndc)
+    # NDC is a fixed map of the world, the training cameras' (the docstring).
+    ndc_size = (training.height, training.width) if config.use_ndc else None
+    return rays_lib.camera_rays(
+        height, width, focal, pose, config.pixel_centers, ndc_size, np.float32(training.focal)
+    )
 
 
 def scene_up(camera_to_worlds: np.ndarray) -> np.ndarray:

@@ -55,9 +55,15 @@ def spacing_to_t(s: jnp.ndarray, config: Config) -> jnp.ndarray:
     return jnp.where(s < 0.5, linear, disparity)
 
 
-def _field_points(rays: Rays, t: jnp.ndarray, config: Config) -> jnp.ndarray:
-    """Points [batch, n, 3] at distances t [batch, n], contracted when the config says."""
-    points = rays.origins[:, None, :] + t[..., None] * rays.directions[:, None, :]
+def _points(rays: Rays, t: jnp.ndarray) -> jnp.ndarray:
+    """Points [batch, n, 3] at distances t [batch, n] along the rays."""
+    return rays.origins[:, None, :] + t[..., None] * rays.directions[:, None, :]
+
+
+def _proposal_points(rays: Rays, t: jnp.ndarray, config: Config) -> jnp.ndarray:
+    """What a proposal network takes: the points, contracted when the config says (the
+    final network's inputs are networks.point_inputs, which contracts them too)."""
+    points = _points(rays, t)
     if config.scene_contraction:
         points = contraction.contract(points, config.contraction_radius)
     return points
@@ -157,7 +163,7 @@ def forward(
         t_edges = spacing_to_t(s_edges, config)
         mids = 0.5 * (t_edges[:, 1:] + t_edges[:, :-1])
         raw = _proposal_mlp(level, config).apply(
-            {"params": params[f"proposal_{level}"]}, _field_points(rays, mids, config)
+            {"params": params[f"proposal_{level}"]}, _proposal_points(rays, mids, config)
         )
         weights = interval_weights(jax.nn.relu(raw), t_edges, rays)
         proposals.append((s_edges, weights))
@@ -170,7 +176,7 @@ def forward(
     t_edges = spacing_to_t(s_edges, config)
     mids = 0.5 * (t_edges[:, 1:] + t_edges[:, :-1])
     viewdirs_enc = viewdir_inputs(rays.viewdirs, config) if config.use_viewdirs else None
-    points = networks.point_inputs(_field_points(rays, mids, config), config)
+    points = networks.point_inputs(_points(rays, mids), config)
     raw_rgb, raw_density = make_mlp(config).apply({"params": params["field"]}, points, viewdirs_enc)
     weights = interval_weights(jax.nn.relu(raw_density), t_edges, rays)
     acc = jnp.sum(weights, axis=-1)
