@@ -376,3 +376,24 @@ def test_the_backdrop_fills_every_missed_ray_and_leaves_the_objects(tmp_path) ->
                                         num_test=1, backdrop=True)  # fmt: skip
     image = iio.imread(scene / "train" / "r_0.png")
     assert image.shape == (16, 16, 4) and np.all(image[..., 3] == 255)
+
+
+@pytest.mark.slow
+def test_the_backdrop_scene_app_writes_an_opaque_scene_and_refuses_a_full_folder(tmp_path):
+    import subprocess
+    import sys
+
+    repo = pathlib.Path(__file__).parents[1]
+
+    def run(*args):
+        command = [sys.executable, "-m", "experiments.backdrop_scene", *args]
+        return subprocess.run(command, capture_output=True, text=True, cwd=repo)
+
+    done = run(f"--out={tmp_path / 'b'}", "--size=8")
+    assert done.returncode == 0, done.stderr
+    assert "unbounded_cpu.flags" in done.stdout
+    image = iio.imread(tmp_path / "b" / "test" / "r_0.png")
+    assert image.shape == (8, 8, 4) and np.all(image[..., 3] == 255)
+    again = run(f"--out={tmp_path / 'b'}")
+    assert again.returncode == 2 and "is not empty" in again.stderr
+    assert "Traceback" not in again.stderr
