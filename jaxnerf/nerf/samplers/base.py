@@ -19,9 +19,24 @@ import numpy as np
 from jax.sharding import Mesh
 
 from jaxnerf.config import Config
-from jaxnerf.nerf import grouping, networks
+from jaxnerf.nerf import encoding, grouping, networks
 from jaxnerf.nerf.networks import Params
 from jaxnerf.nerf.rays import Rays
+
+# Bytes each ray of a render chunk holds whatever the grouping: its inputs, its outputs
+# and their host copies.
+RAY_IO_BYTES = 4 * 32
+
+
+def render_sample_bytes(config: Config) -> int:
+    """An upper estimate of the renderer's memory per sample (forward pass only): a
+    few activations of the widest layer and the encoded input (with the hash encoding,
+    the 8 corners' rows, weights and features of every level)."""
+    encoded = encoding.encoded_size(3, config.num_freqs_xyz, config.include_input)
+    if config.encoding == "hash":
+        encoded = 8 * config.hash_levels * (2 + config.hash_features_per_level)
+    return 4 * (4 * max(config.net_width, config.net_width_viewdirs) + 2 * encoded + 16)
+
 
 # Statistics a group reports that combine over groups by their extreme, not their sum.
 _EXTREMES = {"acc_min": (jnp.minimum, jnp.inf), "acc_max": (jnp.maximum, -jnp.inf)}
@@ -129,10 +144,29 @@ class Sampler:
         int32 where the evaluations differ from ray to ray}."""
         raise NotImplementedError
 
+    def render_in_groups(
+        self, render_group: Any, rays: Rays, config: Config, mesh: Mesh | None
+    ) -> dict[str, jnp.ndarray]:
+        """render_group (rays [group] -> outputs) over a chunk, group after group
+        (group_size): one group's activations at a time stay in cache."""
+        num_devices = 1 if mesh is None else mesh.size
+        batch = rays.origins.shape[0]
+        num_groups = batch // self.group_size(batch, config, num_devices)
+        if num_groups == 1:
+            return render_group(rays)
+        groups = grouping.to_groups(rays, num_groups, mesh)
+        return grouping.from_groups(jax.lax.map(render_group, groups))
+
     def chunk_limits(self, budget: int, config: Config, num_devices: int) -> tuple[int, int]:
         """(multiple, largest): render chunks are multiples of `multiple` rays, and at
-        most `largest` fit in `budget` bytes."""
-        raise NotImplementedError
+        most `largest` fit in `budget` bytes. This default is for samplers whose rays all
+        take samples_per_ray samples, rendered by render_in_groups."""
+        samples = self.samples_per_ray(config)
+        group = self.group_size(grouping.MAX_AUTO_CHUNK, config, num_devices)
+        if group < grouping.MAX_AUTO_CHUNK:  # Grouped (CPU): one group's activations at a time.
+            return group, (budget - group * samples * render_sample_bytes(config)) // RAY_IO_BYTES
+        # The whole chunk at once: every ray holds its samples' activations.
+        return num_devices, budget // (samples * render_sample_bytes(config) + RAY_IO_BYTES)
 
     def evaluations_per_ray(self, image: dict[str, np.ndarray], config: Config) -> np.ndarray:
         """Network evaluations each ray of a rendered image cost (render_image's dict)."""

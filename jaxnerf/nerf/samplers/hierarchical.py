@@ -11,14 +11,10 @@ import numpy as np
 from jax.sharding import Mesh
 
 from jaxnerf.config import Config
-from jaxnerf.nerf import encoding, grouping, networks, sampling, volume_rendering
+from jaxnerf.nerf import networks, sampling, volume_rendering
 from jaxnerf.nerf.networks import Params, make_mlp, point_inputs, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
 from jaxnerf.nerf.samplers.base import Sampler
-
-# Bytes each ray of a render chunk holds whatever the grouping: its inputs, its outputs
-# and their host copies.
-RAY_IO_BYTES = 4 * 32
 
 
 class RayNoise(NamedTuple):
@@ -110,16 +106,6 @@ def render_rays(
     return [coarse, fine]
 
 
-def render_sample_bytes(config: Config) -> int:
-    """An upper estimate of the renderer's memory per sample (forward pass only): a
-    few activations of the widest layer and the encoded input (with the hash encoding,
-    the 8 corners' rows, weights and features of every level)."""
-    encoded = encoding.encoded_size(3, config.num_freqs_xyz, config.include_input)
-    if config.encoding == "hash":
-        encoded = 8 * config.hash_levels * (2 + config.hash_features_per_level)
-    return 4 * (4 * max(config.net_width, config.net_width_viewdirs) + 2 * encoded + 16)
-
-
 class Hierarchical(Sampler):
     name = "hierarchical"
     sums = ("loss", "sq_coarse", "sq_fine", "acc_sum", "acc_min", "acc_max")
@@ -184,28 +170,12 @@ class Hierarchical(Sampler):
     def render_chunk(
         self, params: Params, state: Any, rays: Rays, config: Config, mesh: Mesh | None
     ) -> dict[str, jnp.ndarray]:
-        num_devices = 1 if mesh is None else mesh.size
-        batch = rays.origins.shape[0]
-        num_groups = batch // self.group_size(batch, config, num_devices)
-
         def render_group(group_rays: Rays) -> dict[str, jnp.ndarray]:
             result = render_rays(params, group_rays, config)[-1]
             return {"rgb": result.rgb, "depth": result.depth, "disparity": result.disparity,
                     "acc": result.acc}  # fmt: skip
 
-        if num_groups == 1:
-            return render_group(rays)
-        # One group after another: its activations stay in cache.
-        groups = grouping.to_groups(rays, num_groups, mesh)
-        return grouping.from_groups(jax.lax.map(render_group, groups))
-
-    def chunk_limits(self, budget: int, config: Config, num_devices: int) -> tuple[int, int]:
-        samples = self.samples_per_ray(config)
-        group = self.group_size(grouping.MAX_AUTO_CHUNK, config, num_devices)
-        if group < grouping.MAX_AUTO_CHUNK:  # Grouped (CPU): one group's activations at a time.
-            return group, (budget - group * samples * render_sample_bytes(config)) // RAY_IO_BYTES
-        # The whole chunk at once: every ray holds its samples' activations.
-        return num_devices, budget // (samples * render_sample_bytes(config) + RAY_IO_BYTES)
+        return self.render_in_groups(render_group, rays, config, mesh)
 
     def render_time_fields(self, config: Config) -> dict[str, tuple[str, list[int]]]:
         coarse = sorted({config.num_coarse_samples, 16, 32, 64, 128})

@@ -16,8 +16,7 @@ from jaxnerf.nerf import field_queries, ray_marching
 from jaxnerf.nerf import occupancy_grid as grid_lib
 from jaxnerf.nerf.networks import Params, make_mlp, point_inputs, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
-from jaxnerf.nerf.samplers.base import Sampler
-from jaxnerf.nerf.samplers.hierarchical import RAY_IO_BYTES, render_sample_bytes
+from jaxnerf.nerf.samplers.base import RAY_IO_BYTES, Sampler, render_sample_bytes
 
 # How far a free camera's rays reach (the viewer): the grid's box bounds them anyway.
 VIEW_FAR = 1e4

@@ -22,11 +22,10 @@ import numpy as np
 from jax.sharding import Mesh
 
 from jaxnerf.config import Config
-from jaxnerf.nerf import contraction, grouping, hash_encoding, networks, sampling
+from jaxnerf.nerf import contraction, hash_encoding, networks, sampling
 from jaxnerf.nerf.networks import Params, make_mlp, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
 from jaxnerf.nerf.samplers.base import Sampler
-from jaxnerf.nerf.samplers.hierarchical import RAY_IO_BYTES, render_sample_bytes
 
 # The proposal networks' hash encodings (nerfacto's proposal fields): 5 levels of 2
 # features, tables of 2^14 rows, 16 to PROPOSAL_FINEST[level] cells a side, and one
@@ -255,25 +254,11 @@ class ProposalSampler(Sampler):
     def render_chunk(
         self, params: Params, state: Any, rays: Rays, config: Config, mesh: Mesh | None
     ) -> dict[str, jnp.ndarray]:
-        num_devices = 1 if mesh is None else mesh.size
-        batch = rays.origins.shape[0]
-        num_groups = batch // self.group_size(batch, config, num_devices)
-
         def render_group(group_rays: Rays) -> dict[str, jnp.ndarray]:
             _, final = forward(params, group_rays, config)
             return {name: final[name] for name in ("rgb", "depth", "disparity", "acc")}
 
-        if num_groups == 1:
-            return render_group(rays)
-        groups = grouping.to_groups(rays, num_groups, mesh)
-        return grouping.from_groups(jax.lax.map(render_group, groups))
-
-    def chunk_limits(self, budget: int, config: Config, num_devices: int) -> tuple[int, int]:
-        samples = self.samples_per_ray(config)
-        group = self.group_size(grouping.MAX_AUTO_CHUNK, config, num_devices)
-        if group < grouping.MAX_AUTO_CHUNK:
-            return group, (budget - group * samples * render_sample_bytes(config)) // RAY_IO_BYTES
-        return num_devices, budget // (samples * render_sample_bytes(config) + RAY_IO_BYTES)
+        return self.render_in_groups(render_group, rays, config, mesh)
 
     def evaluations_per_ray(self, image: dict[str, np.ndarray], config: Config) -> np.ndarray:
         return np.full(image["acc"].shape, self.samples_per_ray(config), np.int32)
