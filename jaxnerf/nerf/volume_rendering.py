@@ -58,6 +58,12 @@ def compute_weights(
         axis=-1,
     )
     deltas = deltas * jnp.linalg.norm(directions[..., None, :], axis=-1)
+    return weights_of_intervals(density, deltas)
+
+
+def weights_of_intervals(density: jnp.ndarray, deltas: jnp.ndarray) -> jnp.ndarray:
+    """Weights w_i = T_i (1 - exp(-sigma_i delta_i)) of consecutive intervals along each
+    ray: density and world lengths deltas [batch, n] -> weights [batch, n]."""
     optical_depth = density * deltas
     alpha = 1.0 - jnp.exp(-optical_depth)
     # T_i = exp(-sum_{j<i} sigma_j delta_j): an exclusive cumulative sum, equal to the
@@ -87,12 +93,25 @@ def volume_render(
     white_background: what is not covered (1 - acc) shows white instead of black.
     """
     weights = compute_weights(density, t_vals, directions)
+    return composite(weights, rgb, t_vals, white_background, (t_vals[..., 0], t_vals[..., -1]))
+
+
+def composite(
+    weights: jnp.ndarray,
+    rgb: jnp.ndarray,
+    t_vals: jnp.ndarray,
+    white_background: bool,
+    t_range: tuple[jnp.ndarray, jnp.ndarray],
+) -> RenderResult:
+    """The render of samples with their weights [batch, n]: colour (rgb [batch, n, 3],
+    on white where white_background), opacity, and the expected depth of samples at
+    distances t_vals [batch, n], clipped to t_range ([batch] lowest and highest)."""
     acc = jnp.sum(weights, axis=-1)
     color = jnp.sum(weights[..., None] * rgb, axis=-2)
     if white_background:
         color = color + (1.0 - acc[..., None])
     depth = jnp.sum(weights * t_vals, axis=-1) / jnp.maximum(acc, 1e-10)
-    depth = jnp.clip(depth, t_vals[..., 0], t_vals[..., -1])
+    depth = jnp.clip(depth, *t_range)
     disparity = 1.0 / jnp.maximum(depth, 1e-10)
     return RenderResult(color, depth, disparity, acc, weights)
 

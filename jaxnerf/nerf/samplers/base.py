@@ -189,13 +189,6 @@ class Sampler:
 
     # What the apps ask.
 
-    def density_network(self, params: Params) -> Params:
-        """The parameters of the network whose density a mesh or a grid is read from."""
-        return params[self.network_names_of(params)[-1]]
-
-    def network_names_of(self, params: Params) -> tuple[str, ...]:
-        return tuple(name for name in ("coarse", "fine", "field") if name in params)
-
     def render_time_fields(self, config: Config) -> dict[str, tuple[str, list[int]]]:
         """Fields a viewer may change at render time without retraining: field ->
         (label, values), the trained value among them."""

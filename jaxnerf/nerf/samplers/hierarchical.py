@@ -118,13 +118,15 @@ class Hierarchical(Sampler):
     def samples_per_ray(self, config: Config) -> int:
         return config.num_coarse_samples + config.num_fine_samples
 
-    def evaluations_per_ray(self, image: dict[str, np.ndarray], config: Config) -> np.ndarray:
+    def _evaluations(self, config: Config) -> int:
         """The coarse network at its samples, then (with a fine pass) the fine network
         at the coarse and the fine samples merged (sampling.fine_samples)."""
-        count = config.num_coarse_samples
-        if config.num_fine_samples > 0:
-            count = 2 * config.num_coarse_samples + config.num_fine_samples
-        return np.full(image["acc"].shape, count, np.int32)
+        if config.num_fine_samples == 0:
+            return config.num_coarse_samples
+        return 2 * config.num_coarse_samples + config.num_fine_samples
+
+    def evaluations_per_ray(self, image: dict[str, np.ndarray], config: Config) -> np.ndarray:
+        return np.full(image["acc"].shape, self._evaluations(config), np.int32)
 
     def budget_point(self, values: dict, measured: float | None) -> tuple[float, str]:
         coarse, fine = values["num_coarse_samples"], values["num_fine_samples"]
@@ -134,7 +136,7 @@ class Hierarchical(Sampler):
         return f"{values['num_coarse_samples']}+{values['num_fine_samples']}"
 
     def step_evaluations_per_ray(self, stats: dict, config: Config) -> float:
-        return float(self.evaluations_per_ray({"acc": np.zeros(1)}, config)[0])
+        return float(self._evaluations(config))
 
     def draws(self, key: jax.Array, batch: int, num_groups: int, config: Config) -> tuple:
         return draw_noise(key, batch, config), None

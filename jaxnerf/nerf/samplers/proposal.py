@@ -18,11 +18,10 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.sharding import Mesh
 
 from jaxnerf.config import Config
-from jaxnerf.nerf import contraction, hash_encoding, networks, sampling
+from jaxnerf.nerf import contraction, hash_encoding, networks, sampling, volume_rendering
 from jaxnerf.nerf.networks import Params, make_mlp, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
 from jaxnerf.nerf.samplers.base import Sampler
@@ -72,11 +71,7 @@ def interval_weights(density: jnp.ndarray, t_edges: jnp.ndarray, rays: Rays) -> 
     """w_i = T_i (1 - exp(-sigma_i delta_i)) of intervals [batch, n] between edges
     [batch, n + 1] (distances), with densities [batch, n]."""
     deltas = (t_edges[:, 1:] - t_edges[:, :-1]) * jnp.linalg.norm(rays.directions, axis=-1)[:, None]
-    optical_depth = density * deltas
-    before = jnp.concatenate(
-        [jnp.zeros_like(optical_depth[:, :1]), jnp.cumsum(optical_depth[:, :-1], axis=-1)], -1
-    )
-    return (1.0 - jnp.exp(-optical_depth)) * jnp.exp(-before)
+    return volume_rendering.weights_of_intervals(density, deltas)
 
 
 def interlevel_loss(
@@ -178,14 +173,12 @@ def forward(
     points = networks.point_inputs(_points(rays, mids), config)
     raw_rgb, raw_density = make_mlp(config).apply({"params": params["field"]}, points, viewdirs_enc)
     weights = interval_weights(jax.nn.relu(raw_density), t_edges, rays)
-    acc = jnp.sum(weights, axis=-1)
-    rgb = jnp.sum(weights[..., None] * jax.nn.sigmoid(raw_rgb), axis=-2)
-    if config.white_background:
-        rgb = rgb + (1.0 - acc[:, None])
-    depth = jnp.sum(weights * mids, axis=-1) / jnp.maximum(acc, 1e-10)
-    depth = jnp.clip(depth, t_edges[:, 0], t_edges[:, -1])
-    final = {"s_edges": s_edges, "weights": weights, "rgb": rgb, "acc": acc, "depth": depth,
-             "disparity": 1.0 / jnp.maximum(depth, 1e-10)}  # fmt: skip
+    result = volume_rendering.composite(
+        weights, jax.nn.sigmoid(raw_rgb), mids, config.white_background,
+        (t_edges[:, 0], t_edges[:, -1]),
+    )  # fmt: skip
+    final = {"s_edges": s_edges, "weights": weights, "rgb": result.rgb, "acc": result.acc,
+             "depth": result.depth, "disparity": result.disparity}  # fmt: skip
     return proposals, final
 
 
@@ -260,9 +253,6 @@ class ProposalSampler(Sampler):
 
         return self.render_in_groups(render_group, rays, config, mesh)
 
-    def evaluations_per_ray(self, image: dict[str, np.ndarray], config: Config) -> np.ndarray:
-        return np.full(image["acc"].shape, self.samples_per_ray(config), np.int32)
-
     def step_evaluations_per_ray(self, stats: dict, config: Config) -> float:
         return float(self.samples_per_ray(config))
 
@@ -273,9 +263,6 @@ class ProposalSampler(Sampler):
 
     def budget_text(self, values: dict) -> str:
         return self.budget_point(values, None)[1]
-
-    def density_network(self, params: Params) -> Params:
-        return params["field"]
 
 
 PROPOSAL = ProposalSampler()
