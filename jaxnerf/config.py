@@ -32,7 +32,7 @@ RESUME_RULES = ("refused", "safe")
 # the two lists the same), those that train on random backgrounds and those that
 # sample contracted space.
 SAMPLER_NAMES = ("hierarchical", "occupancy", "proposal")
-RANDOM_BACKGROUND_SAMPLERS = ("occupancy",)
+RANDOM_BACKGROUND_SAMPLERS = ("occupancy", "proposal")
 CONTRACTING_SAMPLERS = ("proposal",)
 
 
@@ -302,8 +302,9 @@ class Config:
     )
     random_background: bool = _field(
         False,
-        "Occupancy sampler: composite each training ray of an RGBA scene (and its render) "
-        "on a random colour, so that empty space must be transparent, not white.",
+        "Occupancy and proposal samplers: composite each training ray's pixel (by its "
+        "alpha, 1 where the image has none) and its render on a random colour, so that "
+        "empty space must be transparent, not white, and opaque pixels must end opaque.",
     )
     # Encoding and network.
     encoding: str = _field(

@@ -127,6 +127,31 @@ def test_the_proposal_sampler_trains_and_renders_the_same_in_any_chunk():
     assert np.all(evaluations == 12 + 6)
 
 
+def test_a_random_background_shows_through_an_empty_field_and_not_through_opaque_pixels():
+    # An empty field (every parameter 0: no density) renders each ray's background
+    # colour itself, on black and on white alike: a transparent pixel costs nothing and an
+    # opaque one of colour c costs |background - c|^2.
+    sampler = sampler_for(TINY)
+    rays = _rays(32)
+    colour = np.full((32, 3), 0.3, np.float32)
+    alpha = np.zeros((32, 1), np.float32)
+    alpha[16:] = 1.0
+    pixels = jnp.asarray(np.concatenate([colour * alpha, alpha], -1))
+    key = jax.random.PRNGKey(3)
+    for white in (False, True):
+        config = dataclasses.replace(TINY, random_background=True, white_background=white)
+        params = jax.tree.map(jnp.zeros_like, train_step.init_state(config).params)
+        per_ray, per_group = sampler.draws(key, 32, 1, config)
+        background = np.asarray(per_ray[1])
+        _, sums = sampler.group_loss(params, None, rays, pixels, per_ray, per_group, config, 32)
+        expected = np.sum((background[16:] - colour[16:]) ** 2)
+        np.testing.assert_allclose(float(sums["squared_error"]), expected, rtol=1e-5)
+    # The samples' draws are those of a run without the background.
+    plain, _ = sampler.draws(key, 32, 1, TINY)
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(per_ray[0]), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_contraction_is_refused_without_the_proposal_sampler():
     with pytest.raises(ConfigError, match="--scene_contraction needs --sampler=proposal"):
         Config(scene_contraction=True).validate()

@@ -205,16 +205,34 @@ class ProposalSampler(Sampler):
         return config.proposal_levels * config.proposal_samples + config.final_samples
 
     def draws(self, key: jax.Array, batch: int, num_groups: int, config: Config) -> tuple:
-        return _uniforms(key, batch, config), None
+        """Per ray: _uniforms' draws and, with --random_background, a background colour
+        [batch, 3] (its own key, so the samples' draws are those of a run without)."""
+        background = None
+        if config.random_background:
+            background = jax.random.uniform(jax.random.fold_in(key, 1), (batch, 3))
+        return (_uniforms(key, batch, config), background), None
 
     def group_loss(
         self, params: Params, state: Any, rays: Rays, pixels: jnp.ndarray, per_ray: tuple,
         per_group: Any, config: Config, batch: int,
     ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:  # fmt: skip
         """The group's share of the batch loss: its squared error over 3 batch, plus
-        the interlevel loss (and the distortion loss) over the batch's rays."""
-        proposals, final = forward(params, rays, config, per_ray)
-        squared_error = jnp.sum((final["rgb"] - pixels[:, :3]) ** 2)
+        the interlevel loss (and the distortion loss) over the batch's rays.
+
+        pixels: [group, 3] colours, or with --random_background [group, 4] premultiplied
+          colours and alpha: both the pixels and the render are composited on each ray's
+          random colour, so that a ray of an opaque pixel must end opaque (a background
+          left part transparent would show the colour), whatever --white_background says.
+        """
+        draws, background = per_ray
+        proposals, final = forward(params, rays, config, draws)
+        rgb = final["rgb"]
+        if background is not None:
+            if config.white_background:  # forward put white behind; take it away.
+                rgb = rgb - (1.0 - final["acc"][:, None])
+            rgb = rgb + (1.0 - final["acc"][:, None]) * background
+            pixels = pixels[:, :3] + (1.0 - pixels[:, 3:]) * background
+        squared_error = jnp.sum((rgb - pixels[:, :3]) ** 2)
         interlevel = sum(
             jnp.sum(interlevel_loss(final["s_edges"], final["weights"], edges, weights))
             for edges, weights in proposals
