@@ -249,6 +249,49 @@ def backdrop_color(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
     return np.clip(base * (0.3 + 1.4 * contrast)[:, None], 0.0, 1.0)
 
 
+def mirrored_repeat(u: np.ndarray) -> np.ndarray:
+    """Texture coordinates [...] repeated and mirrored into [0, 1]: 0..1 forwards, 1..2
+    backwards, and so on, so that a photo tiled this way has no seams."""
+    folded = np.mod(u, 2.0)
+    return np.where(folded > 1.0, 2.0 - folded, folded)
+
+
+def bilinear_lookup(image: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """image [H, W, C] read at fractional pixel positions rows, cols [N] (0 the first
+    pixel's centre, H - 1 the last's; clamped to the image): [N, C]."""
+    height, width = image.shape[:2]
+    rows = np.clip(rows, 0.0, height - 1.0)
+    cols = np.clip(cols, 0.0, width - 1.0)
+    r0 = np.minimum(np.floor(rows).astype(np.int64), height - 2 if height > 1 else 0)
+    c0 = np.minimum(np.floor(cols).astype(np.int64), width - 2 if width > 1 else 0)
+    r1, c1 = np.minimum(r0 + 1, height - 1), np.minimum(c0 + 1, width - 1)
+    fr, fc = (rows - r0)[:, None], (cols - c0)[:, None]
+    top = (1.0 - fc) * image[r0, c0] + fc * image[r0, c1]
+    bottom = (1.0 - fc) * image[r1, c0] + fc * image[r1, c1]
+    return (1.0 - fr) * top + fr * bottom
+
+
+def photo_backdrop_color(
+    origins: np.ndarray, directions: np.ndarray, photo: np.ndarray, radius: float,
+    repeats: tuple[float, float] = (4.0, 2.0),
+) -> np.ndarray:  # fmt: skip
+    """The colour [N, 3] where rays [N, 3] (origins inside, unit directions) leave a
+    sphere of `radius` about the origin, its inside papered with `photo` [H, W, 3]:
+    longitude (about +z) and latitude mapped to the photo's columns and rows, tiled
+    repeats[0] times around and repeats[1] times from pole to pole, mirrored at every
+    seam (mirrored_repeat)."""
+    b = np.einsum("ij,ij->i", origins, directions)
+    c = np.einsum("ij,ij->i", origins, origins) - radius**2
+    t = -b + np.sqrt(np.maximum(b * b - c, 0.0))  # The far root: c < 0 inside.
+    points = origins + t[:, None] * directions
+    longitude = np.arctan2(points[:, 1], points[:, 0])  # (-pi, pi]
+    latitude = np.arcsin(np.clip(points[:, 2] / radius, -1.0, 1.0))  # [-pi/2, pi/2]
+    u = mirrored_repeat((longitude + np.pi) / (2.0 * np.pi) * repeats[0])
+    v = mirrored_repeat((np.pi / 2.0 - latitude) / np.pi * repeats[1])
+    height, width = photo.shape[:2]
+    return bilinear_lookup(photo, v * (height - 1), u * (width - 1))
+
+
 def _objects(textured: bool) -> tuple[Sphere | Box, ...]:
     return SCENE_OBJECTS + (TEXTURED_GROUND,) if textured else SCENE_OBJECTS
 
