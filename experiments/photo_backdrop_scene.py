@@ -128,7 +128,9 @@ def main(argv: list[str]) -> None:
         raise ConfigError(f"--supersample must be at least 1, got {FLAGS.supersample}.")
     object_dir, out = pathlib.Path(FLAGS.object), pathlib.Path(FLAGS.out)
     if not (object_dir / "transforms_train.json").is_file():
-        raise DataError(f"--object={object_dir}: no transforms_train.json (a Blender-layout scene).")
+        raise DataError(
+            f"--object={object_dir}: no transforms_train.json (a Blender-layout scene)."
+        )
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"--out={out} is not empty; name a new folder.")
     photo = _read_photo(pathlib.Path(FLAGS.photo))

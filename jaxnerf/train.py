@@ -12,7 +12,7 @@ Progress goes to stdout and train_dir/metrics.jsonl (with rows for skipped non-f
 steps and blank renders). See docs/training.md, "Faults and resuming". --val_every renders
 a held-out view every N steps (jaxnerf/runs/validation_view.py); --tensorboard also writes
 the rows and those renders as TensorBoard event files (jaxnerf/runs/tensorboard_log.py). The
-loop itself is jaxnerf/runs/training_loop.py; the stop request jaxnerf/training/stop_request.py.
+loop itself is jaxnerf/runs/training_loop.py; the stop request jaxnerf/runs/stop_request.py.
 
 Every device is used, the batch split along rays (jaxnerf/devices.py);
 --coordinator_address, --num_processes and --process_id join several processes
@@ -41,8 +41,9 @@ from jaxnerf.runs.evaluation import evaluate_run
 from jaxnerf.runs.run_config import prepare_train_dir
 from jaxnerf.runs.run_folder import quiet_library_logs
 from jaxnerf.scenes import builtin, datasets
-from jaxnerf.training import guards, ray_store, train_step
-from jaxnerf.training.stop_request import StopRequest, StopWithNothingToSave
+from jaxnerf.runs import guards
+from jaxnerf.training import ray_store, train_step
+from jaxnerf.runs.stop_request import StopRequest, StopWithNothingToSave
 from jaxnerf.viewer import live_view
 
 
@@ -174,13 +175,11 @@ def _train(config: Config, until_step: int | None, stop: StopRequest) -> train_s
         live = _live_viewer(config, split)
         return training_loop.loop(
             config,
-            until_step,
-            stop,
+            training_loop.TrainingRays(all_rays, all_pixels, layout, central_rays),
             checkpointer,
-            (all_rays, all_pixels, layout),
-            central_rays,
-            (board, val_view),
-            None if live is None else live.offer,
+            stop,
+            training_loop.Monitors(board, val_view, None if live is None else live.offer),
+            until_step,
             empty_background=guards.background_is_empty(config, split),
         )
     finally:

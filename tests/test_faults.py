@@ -23,7 +23,8 @@ from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, TrainingError
 from jaxnerf.runs import checkpoints, run_config, run_folder
 from jaxnerf.scenes import builtin, datasets
-from jaxnerf.training import guards, train_step
+from jaxnerf.runs import guards
+from jaxnerf.training import train_step
 from tests.conftest import device_rays, leaves_equal
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]

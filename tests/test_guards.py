@@ -1,4 +1,4 @@
-"""The training loop's guards (jaxnerf/training/guards.py), on their own: counting, verdicts and
+"""The training loop's guards (jaxnerf/runs/guards.py), on their own: counting, verdicts and
 the counters they hand to checkpoints. The loop's use of them is tested end to end in
 test_faults.py (non-finite steps, blank renders and their restart, resumed runs)."""
 
@@ -8,7 +8,7 @@ import pytest
 
 from jaxnerf.config import Config
 from jaxnerf.errors import TrainingError
-from jaxnerf.training import guards
+from jaxnerf.runs import guards
 
 
 def test_nonfinite_guard_counts_in_a_row_and_gives_up_at_the_limit():

@@ -18,6 +18,7 @@ APPS = {
     "experiments.findings", "experiments.capture_check",
     "experiments.viewer_overhead", "experiments.views_picture", "experiments.spiral_picture",
     "experiments.ray_cluster", "experiments.device_memory", "experiments.backdrop_scene",
+    "experiments.photo_backdrop_scene", "experiments.thinned_scene",
 }
 # What each part of the package may import besides itself, from the ground up (the apps,
 # at the top, may import any part). The ground: errors, then config, then devices.

@@ -19,6 +19,7 @@ from jaxnerf.nerf.samplers import occupancy
 from jaxnerf.training import train_step
 
 BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+NO_DRAWS = ray_marching.MarchDraws()
 
 
 # The march compiled as one program (op by op it compiles dozens of tiny ones).
@@ -113,7 +114,9 @@ def test_all_occupied_march_equals_dense_quadrature_forward_and_gradients():
 
     def packed(theta, compaction, piece=0):
         cfg = dataclasses.replace(config, compaction=compaction, train_piece_samples=piece)
-        result = ray_marching.train_pass(_analytic_field(theta, rays), rays, occupied, cfg, jitter)
+        result = ray_marching.train_pass(
+            _analytic_field(theta, rays), rays, occupied, cfg, ray_marching.MarchDraws(jitter)
+        )
         return result.rgb, result.acc, result.fits
 
     theta = _theta()
@@ -150,7 +153,7 @@ def test_render_rounds_equal_one_pass_up_to_early_termination():
     rays = _rays(40, seed=2)
     occupied = jnp.ones((4**3,), bool)
     field = _analytic_field(_theta(), rays, density_scale=10.0)
-    whole = jax.jit(lambda: ray_marching.train_pass(field, rays, occupied, config, None))()
+    whole = jax.jit(lambda: ray_marching.train_pass(field, rays, occupied, config, NO_DRAWS))()
     # Small windows and budgets force many rounds, rays waiting for room.
     rounds = jax.jit(
         lambda: ray_marching.render_rounds(
@@ -186,7 +189,7 @@ def test_thinned_renders_equal_a_training_pass_thinned_at_the_middle_of_each_str
     rays = _rays(40, seed=3)
     occupied = jnp.ones((4**3,), bool)
     field = _analytic_field(_theta(), rays, density_scale=0.5)
-    thinned = jax.jit(lambda: ray_marching.train_pass(field, rays, occupied, config, None))()
+    thinned = jax.jit(lambda: ray_marching.train_pass(field, rays, occupied, config, NO_DRAWS))()
     render = jax.jit(
         lambda c: ray_marching.render_rounds(field, rays, occupied, c, window=3, round_samples=16),
         static_argnums=0,
@@ -239,7 +242,11 @@ def test_one_occupied_cell_holds_every_sample_and_a_slab_gives_the_closed_form()
         return jnp.full((t.shape[0], 3), 0.5), jnp.full(t.shape, sigma)
 
     jitter = jax.random.uniform(jax.random.key(0), (4,))
-    result = jax.jit(lambda: ray_marching.train_pass(slab, rays, occupied, config, jitter))()
+    result = jax.jit(
+        lambda: ray_marching.train_pass(
+            slab, rays, occupied, config, ray_marching.MarchDraws(jitter)
+        )
+    )()
     # The samples train_pass evaluated: the same march and pack, outside it.
     marched = march(rays, occupied, config, jitter)
     pack = jax.jit(sampling.pack_samples, static_argnums=1)(marched.keep, 4 * 64)
@@ -270,14 +277,12 @@ def test_grid_update_marks_the_cells_of_a_known_density_field():
     def ball(points):
         return jnp.where(jnp.linalg.norm(points, axis=-1) < radius, 50.0, 0.0)
 
-    cells_per_update = resolution**3 // 4
-    update_grid = jax.jit(grid_lib.update_grid, static_argnums=(1, 4, 5))
+    update_grid = jax.jit(grid_lib.update_grid, static_argnums=(1, 4))
+    schedule = grid_lib.GridUpdate(BOX, 0.9, resolution**3 // 4)
     grid = grid_lib.init_grid(resolution).density
     key = jax.random.key(0)
     for update in range(4):  # Four updates visit every cell once.
-        grid = update_grid(
-            grid, ball, jax.random.fold_in(key, update), update, cells_per_update, BOX, 0.9
-        )
+        grid = update_grid(grid, ball, jax.random.fold_in(key, update), update, schedule)
     assert bool(jnp.all(grid >= 0))  # Every cell visited.
     step = grid_lib.march_step(BOX, 256)
     occupied = grid_lib.occupied_cells(grid, step, 0.01)
@@ -301,13 +306,13 @@ def test_grid_update_marks_the_cells_of_a_known_density_field():
 
     decayed = grid
     for update in range(4):
-        decayed = update_grid(decayed, moved, key, update, cells_per_update, BOX, 0.9)
+        decayed = update_grid(decayed, moved, key, update, schedule)
     old_only = (distance + half_diagonal < radius) & (
         np.linalg.norm(centres - 0.6, axis=-1) - half_diagonal > 0.3
     )
     np.testing.assert_allclose(np.asarray(decayed)[old_only], 0.9 * np.asarray(grid)[old_only])
     for update in range(4, 4 * 60):
-        decayed = update_grid(decayed, moved, key, update, cells_per_update, BOX, 0.9)
+        decayed = update_grid(decayed, moved, key, update, schedule)
     now = np.asarray(grid_lib.occupied_cells(decayed, step, 0.01)).reshape(occupied.shape)
     assert not np.any(now[old_only]) and np.any(now)
 
@@ -387,7 +392,7 @@ def test_grid_update_also_visits_occupied_cells_once_each():
     resolution, num_cells = 8, 512
     old = jax.random.uniform(jax.random.key(0), (resolution,) * 3, minval=1.0, maxval=2.0)
     occupied = old > 1.5
-    update_grid = jax.jit(grid_lib.update_grid, static_argnums=(1, 4, 5, 6, 8))
+    update_grid = jax.jit(grid_lib.update_grid, static_argnums=(1, 4))
 
     def empty(points):
         return jnp.zeros(points.shape[:1])
@@ -395,7 +400,9 @@ def test_grid_update_also_visits_occupied_cells_once_each():
     block = set(np.asarray(grid_lib.visit_order(jnp.asarray(3), 32, num_cells)).tolist())
     occupied_flat = np.asarray(occupied).reshape(-1)
     for extra in (64, num_cells):
-        new = update_grid(old, empty, jax.random.key(1), 3, 32, BOX, 0.9, occupied, extra)
+        new = update_grid(
+            old, empty, jax.random.key(1), 3, grid_lib.GridUpdate(BOX, 0.9, 32, extra), occupied
+        )
         changed = np.asarray(new != old).reshape(-1)
         visited = set(np.flatnonzero(changed).tolist())
         # The sweep's block, plus occupied cells outside it: `extra` of them, or all.
@@ -408,7 +415,7 @@ def test_grid_update_also_visits_occupied_cells_once_each():
             np.asarray(new).reshape(-1)[changed], 0.9 * np.asarray(old).reshape(-1)[changed]
         )
     with pytest.raises(ValueError, match="occupancy"):
-        grid_lib.update_grid(old, empty, jax.random.key(1), 3, 32, BOX, 0.9, None, 8)
+        grid_lib.update_grid(old, empty, jax.random.key(1), 3, grid_lib.GridUpdate(BOX, 0.9, 32, 8))
 
 
 @pytest.mark.slow
@@ -488,7 +495,9 @@ def test_thinned_march_of_a_constant_slab_keeps_its_opacity_on_average():
 
     jitter = jax.random.uniform(jax.random.key(0), (8,))
     run = jax.jit(
-        lambda c, phase: ray_marching.train_pass(slab, rays, occupied, c, jitter, phase=phase),
+        lambda c, phase: ray_marching.train_pass(
+            slab, rays, occupied, c, ray_marching.MarchDraws(jitter, phase=phase)
+        ),
         static_argnums=0,
     )
     dense = run(unthinned, None)
@@ -596,7 +605,7 @@ def test_culling_drops_only_steps_behind_opaque_matter():
         return field(ray_index, t)[1]
 
     def run(cfg):
-        return ray_marching.train_pass(field, rays, occupied, cfg, None, density_field=density)
+        return ray_marching.train_pass(field, rays, occupied, cfg, NO_DRAWS, density_field=density)
 
     whole = jax.jit(lambda: run(dataclasses.replace(config, cull_samples_per_ray=0)))()
     culled = jax.jit(lambda: run(config))()

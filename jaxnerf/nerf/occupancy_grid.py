@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import flax
 import jax
@@ -150,21 +151,29 @@ def cell_points(
     return lo + (ijk + jitter) / resolution * (hi - lo)
 
 
+class GridUpdate(NamedTuple):
+    """What every update of a grid does (static, hashable): the box the grid covers, the
+    decay of a visited cell's old density, the cells of the sweep one update visits,
+    and how many occupied cells outside the sweep it visits besides."""
+
+    box: Box
+    decay: float
+    cells_per_update: int
+    occupied_per_update: int = 0
+
+
 def update_grid(
     grid: jnp.ndarray,
     density_fn: Callable[[jnp.ndarray], jnp.ndarray],
     key: jax.Array,
     update_index: jnp.ndarray,
-    cells_per_update: int,
-    box: Box,
-    decay: float,
+    update: GridUpdate,
     occupied: jnp.ndarray | None = None,
-    occupied_per_update: int = 0,
 ) -> jnp.ndarray:
-    """One grid update: the density network visits cells_per_update cells of the
-    scrambled order (visit_order), and up to occupied_per_update other cells among
-    the occupied ones (occupied_visits), so that occupied cells are refreshed, and
-    pruned once empty, more often than the sweep of every cell comes round.
+    """One grid update: the density network visits update.cells_per_update cells of the
+    scrambled order (visit_order), and up to update.occupied_per_update other cells
+    among the occupied ones (occupied_visits), so that occupied cells are refreshed,
+    and pruned once empty, more often than the sweep of every cell comes round.
 
     Each visited cell is queried at one uniformly jittered point inside it and keeps
     max(decay * old, new) (the new density alone on its first visit).
@@ -175,9 +184,10 @@ def update_grid(
       occupied cells starts).
     update_index: scalar int32, which block of visit_order to visit.
     occupied: [R, R, R] bool, the occupancy the visits of occupied cells pick from
-      (needed when occupied_per_update > 0).
+      (needed when update.occupied_per_update > 0).
     Returns: the updated [R, R, R] grid.
     """
+    box, decay, cells_per_update, occupied_per_update = update
     resolution = grid.shape[0]
     num_cells = grid.size
     cells = visit_order(update_index, min(cells_per_update, num_cells), num_cells)

@@ -228,33 +228,43 @@ def cull_hidden_steps(
     return keep.reshape(batch, num_steps), pack.ray_fits
 
 
+class MarchDraws(NamedTuple):
+    """The randomness of one training pass over rays [batch] (each None: none drawn).
+
+    jitter: [batch] uniform offsets of the march's first step (None: no jitter).
+    density_noise: [batch * samples_per_ray] noise on the raw density per slot.
+    background: [batch, 3] colour behind each ray (None: config.white_background).
+    phase: [batch] uniform draws for the thinning (None: the middle of each stride).
+    """
+
+    jitter: jnp.ndarray | None = None
+    density_noise: jnp.ndarray | None = None
+    background: jnp.ndarray | None = None
+    phase: jnp.ndarray | None = None
+
+
 def train_pass(
     field: Field,
     rays: Rays,
     occupied: jnp.ndarray,
     config: Config,
-    jitter: jnp.ndarray | None,
-    density_noise: jnp.ndarray | None = None,
-    background: jnp.ndarray | None = None,
+    draws: MarchDraws,
     density_field: DensityField | None = None,
-    phase: jnp.ndarray | None = None,
 ) -> MarchedRender:
-    """The training forward pass of the occupancy sampler over rays [batch].
+    """The training forward pass of the occupancy sampler over rays [batch], with the
+    draws of its randomness.
 
     The kept steps go into batch * samples_per_ray slots (config.compaction:
     'packed', one budget for the batch; 'per_ray', samples_per_ray slots per ray).
     With config.max_samples_per_ray, a ray with more kept steps than that is thinned
     to every s-th of them first (sampling.thin_kept_steps), each then s steps long.
-    density_noise: [batch * samples_per_ray] noise on the raw density per slot, or None.
-    background: [batch, 3] colour behind each ray, or None (config.white_background).
     density_field: the network's density alone, for the culling pass of
       config.cull_samples_per_ray.
-    phase: [batch] uniform draws for the thinning, or None (the middle of each stride).
     With packed compaction the network sees the budget config.train_piece_samples at a
     time, up to its last used slot (evaluate_in_pieces).
     """
     batch = rays.origins.shape[0]
-    marched = march(rays, occupied, config, jitter)
+    marched = march(rays, occupied, config, draws.jitter)
     kept = marched.keep  # In occupied cells, before any culling.
     culled_fits = jnp.ones((batch,), bool)
     if config.cull_samples_per_ray > 0:
@@ -266,7 +276,9 @@ def train_pass(
         marched = marched._replace(keep=keep)
     stride = None
     if config.max_samples_per_ray > 0:
-        keep, stride = sampling.thin_kept_steps(marched.keep, config.max_samples_per_ray, phase)
+        keep, stride = sampling.thin_kept_steps(
+            marched.keep, config.max_samples_per_ray, draws.phase
+        )
         marched = marched._replace(keep=keep)
     if config.compaction == "packed":
         pack = sampling.pack_samples(marched.keep, batch * config.samples_per_ray)
@@ -279,7 +291,7 @@ def train_pass(
         )
     else:  # Slots per ray: the used ones are not first.
         rgb, raw_density = field(pack.ray_index, t)
-    density = volume_rendering.density_from_raw(raw_density, density_noise)
+    density = volume_rendering.density_from_raw(raw_density, draws.density_noise)
     step_length = marched.step_length
     if stride is not None:
         step_length = step_length * stride[jnp.minimum(pack.ray_index, batch - 1)]
@@ -297,7 +309,7 @@ def train_pass(
         num_samples,
         kept,
         config,
-        background,
+        draws.background,
     )
 
 

@@ -3,33 +3,60 @@ checkpoints, validation renders and logs a run carries from step to step."""
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import functools
 import os
 import pathlib
 import time
+from collections.abc import Callable
 
 import jax
 
 from jaxnerf import devices
 from jaxnerf.config import Config
+from jaxnerf.nerf.rays import Rays
 from jaxnerf.runs import tensorboard_log, validation_view
 from jaxnerf.runs.progress_log import MetricsLog, Progress
-from jaxnerf.training import guards, train_step
-from jaxnerf.training.stop_request import StopRequest
+from jaxnerf.runs import guards
+from jaxnerf.training import ray_store, train_step
+from jaxnerf.runs.stop_request import StopRequest
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingRays:
+    """The rays a run trains on (ray_store.load_train_rays): Rays [slots, 3] each and
+    pixels [slots, 3 or 4], split along rays over the mesh; their layout; and with
+    --precrop_steps the global indices of the images' central rays (None without)."""
+
+    rays: Rays
+    pixels: jax.Array
+    layout: ray_store.RayLayout
+    central: jax.Array | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Monitors:
+    """What shows a run as it trains: its TensorBoard log, its validation view (None
+    without --val_every), and on_step, None or called with (step, state) after each
+    step (the live viewer's Viewer.offer; cheap unless a browser is watching)."""
+
+    board: tensorboard_log.TensorBoardLog
+    val_view: validation_view.ValidationView | None = None
+    on_step: Callable[[int, train_step.TrainState], None] | None = None
 
 
 class TrainingRun:
     """What the training loop carries from step to step besides the train state: the
     checkpointer, the metrics log, the stop request and the guards' counters, and what
-    shows the run: its TensorBoard log and validation view (monitors)."""
+    shows the run (Monitors)."""
 
-    def __init__(self, config: Config, checkpointer, stop: StopRequest, layout, monitors,
-                 empty_background=None):  # fmt: skip
+    def __init__(self, config: Config, checkpointer, stop: StopRequest, layout,
+                 monitors: Monitors, empty_background=None):  # fmt: skip
         self.config, self.checkpointer, self.stop, self.layout = config, checkpointer, stop, layout
         self.train_dir = pathlib.Path(config.train_dir)
         self.log = MetricsLog(self.train_dir / "metrics.jsonl", enabled=devices.is_main_process())
-        self.board, self.val_view = monitors
+        self.board, self.val_view = monitors.board, monitors.val_view
         self.nonfinite = guards.NonfiniteGuard(config.max_nonfinite_steps)
         # Moving the run's folders aside on a restart is left to single-process runs.
         self.blank = guards.BlankGuard(
@@ -143,18 +170,22 @@ class TrainingRun:
         return state
 
 
-def loop(config, until_step, stop, checkpointer, store, central_rays, monitors, on_step=None,
-          empty_background=None):  # fmt: skip
-    """The training loop of train(), from the newest intact checkpoint on.
+def loop(
+    config: Config,
+    training: TrainingRays,
+    checkpointer,
+    stop: StopRequest,
+    monitors: Monitors,
+    until_step: int | None = None,
+    empty_background: bool | None = None,
+) -> train_step.TrainState:
+    """The training loop of train(), from the newest intact checkpoint on, to
+    config.max_steps or until_step if sooner.
 
-    store: (all_rays, all_pixels, layout) of devices.load_train_rays.
-    monitors: (TensorBoardLog, ValidationView or None without --val_every).
-    on_step: None, or called with (step, state) after each step (the live viewer's
-      Viewer.offer; cheap unless a browser is watching).
     empty_background: whether the training images show empty space around the scene
       (guards.background_is_empty; None: the dataset's usual).
     """
-    all_rays, all_pixels, layout = store
+    layout = training.layout
     run = TrainingRun(config, checkpointer, stop, layout, monitors, empty_background)
     state = run.restore()
     step = int(state.step)
@@ -163,9 +194,9 @@ def loop(config, until_step, stop, checkpointer, store, central_rays, monitors, 
     progress = Progress(config, last_step, run.log, run.board)
     while step < last_step:
         honour_stop_request(stop, run, state)
-        subset = central_rays if step < config.precrop_steps else None
+        subset = training.central if step < config.precrop_steps else None
         state, stats = train_step.train_step(
-            state, all_rays, all_pixels, compile_config, layout, subset
+            state, training.rays, training.pixels, compile_config, layout, subset
         )
         stats = jax.device_get(stats)
         step += 1
@@ -176,8 +207,8 @@ def loop(config, until_step, stop, checkpointer, store, central_rays, monitors, 
             progress.restart()
             continue
         progress.step_done(step, stats)
-        if on_step is not None:
-            on_step(step, state)
+        if monitors.on_step is not None:
+            monitors.on_step(step, state)
         if config.val_every and step % config.val_every == 0:
             progress.leave_out(run.validate(state, step))
         if step % config.checkpoint_every == 0 or step == last_step:

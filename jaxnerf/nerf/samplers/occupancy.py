@@ -100,11 +100,8 @@ def updated_grid(
             lambda points: field_queries.density_at(params["field"], points, config),
             key,
             step // config.grid_update_every,
-            cells,
-            box,
-            config.grid_decay,
+            grid_lib.GridUpdate(box, config.grid_decay, cells, occupied_cells),
             grid.occupied,
-            occupied_cells,
         )
         occupied = grid_lib.occupied_cells(density, step_length, config.grid_threshold)
         return grid_lib.OccupancyGrid(density, occupied.reshape(density.shape))
@@ -183,9 +180,8 @@ class Occupancy(Sampler):
             phase = jax.random.uniform(jax.random.fold_in(key, 1), (rays.origins.shape[0],))
         field = packed_field(params["field"], rays, config)
         density = packed_density(params["field"], rays, config)
-        result = ray_marching.train_pass(
-            field, rays, state.occupied, config, jitter, noise, background, density, phase
-        )
+        draws = ray_marching.MarchDraws(jitter, noise, background, phase)
+        result = ray_marching.train_pass(field, rays, state.occupied, config, draws, density)
         fits = result.fits
         squared_error = jnp.sum(jnp.where(fits[:, None], (result.rgb - pixels) ** 2, 0.0))
         return squared_error, {
