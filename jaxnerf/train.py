@@ -36,14 +36,13 @@ from jaxnerf import devices
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.nerf.samplers import sampler_for
-from jaxnerf.runs import checkpoints, tensorboard_log, training_loop, validation_view
+from jaxnerf.runs import checkpoints, guards, tensorboard_log, training_loop, validation_view
 from jaxnerf.runs.evaluation import evaluate_run
 from jaxnerf.runs.run_config import prepare_train_dir
 from jaxnerf.runs.run_folder import quiet_library_logs
-from jaxnerf.scenes import builtin, datasets
-from jaxnerf.runs import guards
-from jaxnerf.training import ray_store, train_step
 from jaxnerf.runs.stop_request import StopRequest, StopWithNothingToSave
+from jaxnerf.scenes import builtin, datasets
+from jaxnerf.training import ray_store, train_step
 from jaxnerf.viewer import live_view
 
 

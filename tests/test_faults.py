@@ -21,9 +21,8 @@ import pytest
 from jaxnerf import train as train_lib
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, TrainingError
-from jaxnerf.runs import checkpoints, run_config, run_folder
+from jaxnerf.runs import checkpoints, guards, run_config, run_folder
 from jaxnerf.scenes import builtin, datasets
-from jaxnerf.runs import guards
 from jaxnerf.training import train_step
 from tests.conftest import device_rays, leaves_equal
 

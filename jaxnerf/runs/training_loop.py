@@ -16,11 +16,10 @@ import jax
 from jaxnerf import devices
 from jaxnerf.config import Config
 from jaxnerf.nerf.rays import Rays
-from jaxnerf.runs import tensorboard_log, validation_view
+from jaxnerf.runs import guards, tensorboard_log, validation_view
 from jaxnerf.runs.progress_log import MetricsLog, Progress
-from jaxnerf.runs import guards
-from jaxnerf.training import ray_store, train_step
 from jaxnerf.runs.stop_request import StopRequest
+from jaxnerf.training import ray_store, train_step
 
 
 @dataclasses.dataclass(frozen=True)
