@@ -165,7 +165,7 @@ def summarize(config: Config, splits: dict[str, reading.SceneSplit]) -> str:
                 f"for {outside} of {len(all_poses)} cameras; check --near and --far."
             )
     if sampler_for(config).covers_grid_box:
-        frame = "NDC" if config.use_ndc else "world"
+        frame = "NDC" if config.use_ndc else "contracted" if config.scene_contraction else "world"
         lines.append(
             f"occupancy grid: {config.grid_resolution}^3 cells over "
             f"{grid_lib.box_text(config.grid_bounds)} ({frame} coordinates, --grid_box)."

@@ -33,7 +33,7 @@ RESUME_RULES = ("refused", "safe")
 # sample contracted space.
 SAMPLER_NAMES = ("hierarchical", "occupancy", "proposal")
 RANDOM_BACKGROUND_SAMPLERS = ("occupancy", "proposal")
-CONTRACTING_SAMPLERS = ("proposal",)
+CONTRACTING_SAMPLERS = ("occupancy", "proposal")
 
 
 def _field(
@@ -180,7 +180,8 @@ class Config:
         False,
         "Contract space beyond --contraction_radius into a ball of radius 2 before the "
         "network sees a point (mip-NeRF 360): a background at any distance fits the hash "
-        "encoding, whose box becomes [-2, 2]^3. Needs --sampler=proposal.",
+        "encoding (and the occupancy grid), whose box becomes [-2, 2]^3. Needs "
+        "--sampler=proposal or --sampler=occupancy (which then marches to --background_far).",
     )
     contraction_radius: float = _field(
         2.0, "Scene contraction: the world radius left as it is (mapped to the unit ball)."
@@ -689,8 +690,8 @@ class Config:
             )
         if self.scene_contraction and self.sampler not in CONTRACTING_SAMPLERS:
             raise ConfigError(
-                "--scene_contraction needs --sampler=proposal (the occupancy grid and the "
-                "hierarchical sampler's linear samples cover a bounded box)."
+                f"--scene_contraction needs --sampler={' or '.join(CONTRACTING_SAMPLERS)} "
+                "(the hierarchical sampler's samples, linear in depth, cover a bounded box)."
             )
         if self.proposal_levels > 2:
             raise ConfigError(f"--proposal_levels must be 1 or 2, got {self.proposal_levels}.")

@@ -49,14 +49,14 @@ def test_contraction_keeps_the_ball_and_squeezes_the_rest_below_radius_two():
 def test_the_spacing_covers_near_to_far_linearly_then_disparity_to_the_background():
     cfg = dataclasses.replace(TINY, near=1.0, far=6.0, background_far=1000.0)
     s = jnp.linspace(0.0, 1.0, 101)
-    t = np.asarray(proposal.spacing_to_t(s, cfg))
+    t = np.asarray(contraction.spacing_to_t(s, cfg))
     assert t[0] == pytest.approx(1.0) and t[50] == pytest.approx(6.0)
     assert t[-1] == pytest.approx(1000.0, rel=1e-4) and np.all(np.diff(t) > 0)
     np.testing.assert_allclose(t[:51], 1.0 + 10.0 * np.asarray(s[:51]), rtol=1e-6)
     u = 2 * np.asarray(s[50:]) - 1  # Linear in disparity beyond far.
     np.testing.assert_allclose(1 / t[50:], (1 - u) / 6.0 + u / 1000.0, rtol=1e-5)
     bounded = dataclasses.replace(cfg, background_far=0.0)
-    np.testing.assert_allclose(proposal.spacing_to_t(s, bounded), 1.0 + 5.0 * s, rtol=1e-6)
+    np.testing.assert_allclose(contraction.spacing_to_t(s, bounded), 1.0 + 5.0 * s, rtol=1e-6)
 
 
 def test_interval_weights_of_a_constant_slab_match_the_closed_form():
@@ -152,8 +152,8 @@ def test_a_random_background_shows_through_an_empty_field_and_not_through_opaque
         np.testing.assert_array_equal(a, b)
 
 
-def test_contraction_is_refused_without_the_proposal_sampler():
-    with pytest.raises(ConfigError, match="--scene_contraction needs --sampler=proposal"):
+def test_contraction_is_refused_with_the_hierarchical_sampler():
+    with pytest.raises(ConfigError, match="--scene_contraction needs --sampler=occupancy or"):
         Config(scene_contraction=True).validate()
     with pytest.raises(ConfigError, match="--background_far"):
         Config(sampler="proposal", background_far=3.0).validate()

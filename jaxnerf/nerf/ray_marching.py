@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxnerf.config import Config
+from jaxnerf.nerf import contraction, sampling, volume_rendering
 from jaxnerf.nerf import occupancy_grid as grid_lib
-from jaxnerf.nerf import sampling, volume_rendering
 from jaxnerf.nerf.rays import Rays
 
 # (ray_index [S] int32, t [S] float32) -> (rgb [S, 3] in [0, 1], raw density [S]);
@@ -58,13 +58,17 @@ RENDER_PIECE_SAMPLES = 4096
 
 class Marched(NamedTuple):
     """The march of a batch of rays: step k of ray i lies at distance
-    t_start[i] + (k + offset[i]) * step_t[i] (sampling.march_distances).
+    t_start[i] + (k + offset[i]) * step_t[i] (sampling.march_distances), or with scene
+    contraction at contraction.spacing_to_t of that position s in [0, 1].
 
-    t_start: [batch] float32, where each ray enters the marched interval.
-    step_t: [batch] float32, one step in units of t.
+    t_start: [batch] float32, where each ray enters the marched interval (0 in s).
+    step_t: [batch] float32, one step in units of t (or of s).
     offset: [batch] float32, the jitter in [0, 1) of each ray's steps (0.5: midpoints).
     keep: [batch, num_steps] bool, steps inside the interval and in an occupied cell.
-    step_length: python float, the world length of one step.
+    step_length: python float, the world length of one step (uniform steps).
+    warp: None for uniform steps in t; with scene contraction the config whose
+      spacing_to_t maps s to t, and each ray's direction length [batch] (world
+      lengths of steps, which then grow with distance: step_lengths).
 
     The distances are not stored: a render's march holds 15 million steps, and
     writing them out (then padding them into blocks) took as long as finding them.
@@ -75,6 +79,7 @@ class Marched(NamedTuple):
     offset: jnp.ndarray
     keep: jnp.ndarray
     step_length: float
+    warp: tuple[Config, jnp.ndarray] | None = None
 
 
 def num_march_steps(config: Config) -> int:
@@ -100,6 +105,8 @@ def march(
     resolution = round(occupied.size ** (1 / 3))
     num_steps = num_march_steps(config) if num_steps is None else num_steps
     step_length = grid_lib.march_step(box, config.march_steps)
+    if config.scene_contraction:
+        return _contracted_march(rays, occupied, config, jitter, num_steps, step_length)
     t_enter, t_exit = grid_lib.ray_box_interval(rays.origins, rays.directions, box)
     t_start = jnp.maximum(t_enter, config.near)
     t_end = jnp.minimum(t_exit, config.far)
@@ -121,6 +128,31 @@ def march(
     return Marched(t_start, step_t, offset, keep, step_length)
 
 
+def _contracted_march(
+    rays: Rays, occupied: jnp.ndarray, config: Config, jitter: jnp.ndarray | None,
+    num_steps: int, step_length: float,
+) -> Marched:  # fmt: skip
+    """march with scene contraction: config.march_steps uniform steps of s over [0, 1]
+    (contraction.spacing_to_t: linear in t over [near, far], then linear in disparity
+    to background_far), each step's point contracted into the grid's [-2, 2]^3. Every
+    ray crosses the whole of s, so each keeps the steps in occupied cells."""
+    resolution = round(occupied.size ** (1 / 3))
+    batch = rays.origins.shape[0]
+    step_s = jnp.full((batch,), 1.0 / config.march_steps, jnp.float32)
+    t_start = jnp.zeros((batch,), jnp.float32)
+    offset = jnp.full((batch,), 0.5, jnp.float32) if jitter is None else jitter
+    s_vals = sampling.march_distances(t_start, step_s, num_steps, offset)
+    t_vals = contraction.spacing_to_t(jnp.minimum(s_vals, 1.0), config)
+    points = rays.origins[:, None, :] + t_vals[..., None] * rays.directions[:, None, :]
+    contracted = contraction.contract(points, config.contraction_radius)
+    cell = grid_lib.cell_of(tuple(contracted[..., axis] for axis in range(3)), config.grid_bounds,
+                            resolution)  # fmt: skip
+    inside = s_vals < 1.0
+    keep = inside & occupied.reshape(-1)[cell]
+    norms = jnp.linalg.norm(rays.directions, axis=-1)
+    return Marched(t_start, step_s, offset, keep, step_length, (config, norms))
+
+
 def packed_distances(
     marched: Marched, ray_index: jnp.ndarray, step_index: jnp.ndarray
 ) -> jnp.ndarray:
@@ -128,7 +160,27 @@ def packed_distances(
     unused slots: clipped)."""
     rows = jnp.minimum(ray_index, marched.t_start.shape[0] - 1)
     steps = step_index.astype(jnp.float32) + marched.offset[rows]
-    return marched.t_start[rows] + steps * marched.step_t[rows]
+    position = marched.t_start[rows] + steps * marched.step_t[rows]
+    if marched.warp is None:
+        return position
+    return contraction.spacing_to_t(jnp.minimum(position, 1.0), marched.warp[0])
+
+
+def step_lengths(
+    marched: Marched, ray_index: jnp.ndarray, step_index: jnp.ndarray
+) -> jnp.ndarray | float:
+    """The world length of packed steps: marched.step_length for uniform steps; with
+    scene contraction [S] float32, the world length of the span of s each covers,
+    |d| (t(s + ds/2) - t(s - ds/2)) within [0, 1]."""
+    if marched.warp is None:
+        return marched.step_length
+    config, norms = marched.warp
+    rows = jnp.minimum(ray_index, marched.t_start.shape[0] - 1)
+    middle = (step_index.astype(jnp.float32) + marched.offset[rows]) * marched.step_t[rows]
+    half = 0.5 * marched.step_t[rows]
+    lo = contraction.spacing_to_t(jnp.clip(middle - half, 0.0, 1.0), config)
+    hi = contraction.spacing_to_t(jnp.clip(middle + half, 0.0, 1.0), config)
+    return norms[rows] * (hi - lo)
 
 
 def evaluate_in_pieces(
@@ -219,7 +271,8 @@ def cull_hidden_steps(
     t = packed_distances(marched, pack.ray_index, pack.step_index)
     raw = jax.lax.stop_gradient(density_field(pack.ray_index, t))
     density = volume_rendering.density_from_raw(raw)
-    optical = jnp.where(pack.valid, density * marched.step_length, 0.0)
+    lengths = step_lengths(marched, pack.ray_index, pack.step_index)
+    optical = jnp.where(pack.valid, density * lengths, 0.0)
     before = volume_rendering.segmented_cumsum(optical, pack.ray_index) - optical
     alive = pack.valid & (before < _STOP_OPTICAL_DEPTH)
     # Slots of unused or hidden steps point past the end and are dropped.
@@ -292,7 +345,7 @@ def train_pass(
     else:  # Slots per ray: the used ones are not first.
         rgb, raw_density = field(pack.ray_index, t)
     density = volume_rendering.density_from_raw(raw_density, draws.density_noise)
-    step_length = marched.step_length
+    step_length = step_lengths(marched, pack.ray_index, pack.step_index)
     if stride is not None:
         step_length = step_length * stride[jnp.minimum(pack.ray_index, batch - 1)]
     composite = volume_rendering.composite_packed(
@@ -317,17 +370,17 @@ def _render_march(
     rays: Rays, occupied: jnp.ndarray, config: Config, num_steps: int
 ) -> tuple[Marched, jnp.ndarray]:
     """The deterministic march of a render, thinned to config.render_max_samples_per_ray
-    kept steps per ray when set, and each ray's step length [batch] (s steps for a
-    stride s)."""
+    kept steps per ray when set, and each ray's stride [batch] (1, or s: each kept
+    step then stands for s steps)."""
     marched = march(rays, occupied, config, None, num_steps)
-    step_lengths = jnp.full((rays.origins.shape[0],), marched.step_length, jnp.float32)
+    strides = jnp.ones((rays.origins.shape[0],), jnp.float32)
     if config.render_max_samples_per_ray > 0:
         thinned, stride = sampling.thin_kept_steps(
             marched.keep, config.render_max_samples_per_ray, None
         )
         marched = marched._replace(keep=thinned)
-        step_lengths = step_lengths * stride
-    return marched, step_lengths
+        strides = strides * stride
+    return marched, strides
 
 
 def render_rounds(
@@ -355,7 +408,7 @@ def render_rounds(
     """
     batch = rays.origins.shape[0]
     num_blocks = -(-num_march_steps(config) // window)
-    marched, step_lengths = _render_march(rays, occupied, config, num_blocks * window)
+    marched, strides = _render_march(rays, occupied, config, num_blocks * window)
     keep = marched.keep.reshape(batch, num_blocks, window)
     occupied_blocks = jnp.any(keep, axis=-1)
     # Per ray, its blocks with kept steps first (in march order): [batch, num_blocks].
@@ -386,7 +439,7 @@ def render_rounds(
             rgb,
             volume_rendering.density_from_raw(raw_density),
             t,
-            step_lengths[packed_rows],
+            step_lengths(marched, pack.ray_index, steps) * strides[packed_rows],
             pack.ray_index,
             pack.valid,
             batch,

@@ -158,6 +158,8 @@ def grid_box_warnings(split: SceneSplit, config: Config, rays_per_side: int = 64
     checked on the rays of each camera shrunk to about rays_per_side pixels a side
     (the same field of view, so the same spread of rays at a fraction of the memory).
     """
+    if config.scene_contraction:  # The contracted box holds all of space.
+        return []
     if not config.use_ndc:
         return grid_lib.box_warnings(config.grid_bounds, split.camera_to_worlds)
     shrink = max(1, min(split.height, split.width) // rays_per_side)

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from jax.sharding import Mesh
 
 from jaxnerf.config import Config
-from jaxnerf.nerf import field_queries, ray_marching
+from jaxnerf.nerf import contraction, field_queries, ray_marching
 from jaxnerf.nerf import occupancy_grid as grid_lib
 from jaxnerf.nerf.networks import Params, make_mlp, point_inputs, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
@@ -78,6 +78,18 @@ def first_grid_update(config: Config) -> int:
     return -(-config.grid_warmup_steps // every) * every
 
 
+def grid_point_density(params: Params, points: jnp.ndarray, config: Config) -> jnp.ndarray:
+    """The field's density at points [M, 3] of the grid's box: world points, or with
+    scene contraction contracted ones (mapped back to the world, where the field
+    contracts them again; the corners of [-2, 2]^3 beyond the ball of radius 2, which
+    no world point reaches, are empty)."""
+    if not config.scene_contraction:
+        return field_queries.density_at(params, points, config)
+    world = contraction.uncontract(points, config.contraction_radius)
+    reached = jnp.sum(points * points, axis=-1) < contraction.CONTRACTED_RADIUS**2
+    return jnp.where(reached, field_queries.density_at(params, world, config), 0.0)
+
+
 def updated_grid(
     grid: grid_lib.OccupancyGrid, params: Params, step: jnp.ndarray, key: jax.Array,
     config: Config,
@@ -97,7 +109,7 @@ def updated_grid(
     def visit(grid: grid_lib.OccupancyGrid, cells: int, occupied_cells: int):
         density = grid_lib.update_grid(
             grid.density,
-            lambda points: field_queries.density_at(params["field"], points, config),
+            lambda points: grid_point_density(params["field"], points, config),
             key,
             step // config.grid_update_every,
             grid_lib.GridUpdate(box, config.grid_decay, cells, occupied_cells),
@@ -246,8 +258,9 @@ class Occupancy(Sampler):
     def view_config(self, config: Config) -> Config:
         """Outside NDC its steps are bounded by the grid's box (as nerfstudio's box
         collider bounds rays), so a camera farther away than --far, or nearer than
-        --near, still sees the whole scene."""
-        if config.use_ndc:
+        --near, still sees the whole scene. With scene contraction its steps already
+        reach --background_far."""
+        if config.use_ndc or config.scene_contraction:
             return config
         return dataclasses.replace(config, near=0.0, far=VIEW_FAR)
 

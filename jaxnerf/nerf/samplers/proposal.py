@@ -1,7 +1,7 @@
 """The proposal sampler (mip-NeRF 360, Barron et al. 2022; nerfstudio's nerfacto): one or
 two small proposal density networks place the samples of the final network.
 
-Along each ray the samples live in a normalised coordinate s in [0, 1] (spacing_to_t):
+Along each ray the samples live in a normalised coordinate s in [0, 1] (contraction.spacing_to_t):
 linear in distance over [near, far] and, with --background_far, linear in disparity
 beyond it, so that a background at any distance is sampled. The first proposal network
 is evaluated on evenly spaced intervals of s (jittered in training); its weights are a
@@ -35,22 +35,6 @@ PROPOSAL_FINEST = (128, 256)
 PROPOSAL_WIDTH = 16
 # Keeps the interlevel loss finite where the final weight is 0.
 _EPS = 1e-7
-
-
-def spacing_to_t(s: jnp.ndarray, config: Config) -> jnp.ndarray:
-    """Distances along the ray of normalised positions s [...] in [0, 1].
-
-    Without a background (background_far 0): near + s (far - near). With one: the
-    first half of s covers [near, far] linearly, the second (far, background_far]
-    linearly in disparity (1 / t).
-    """
-    near, far, back = config.near, config.far, config.background_far
-    if back <= 0:
-        return near + s * (far - near)
-    linear = near + 2.0 * s * (far - near)
-    u = jnp.clip(2.0 * s - 1.0, 0.0, 1.0)
-    disparity = 1.0 / ((1.0 - u) / far + u / back)
-    return jnp.where(s < 0.5, linear, disparity)
 
 
 def _points(rays: Rays, t: jnp.ndarray) -> jnp.ndarray:
@@ -154,7 +138,7 @@ def forward(
     s_edges = _first_edges(batch, jitter, config.proposal_samples)
     proposals = []
     for level in range(config.proposal_levels):
-        t_edges = spacing_to_t(s_edges, config)
+        t_edges = contraction.spacing_to_t(s_edges, config)
         mids = 0.5 * (t_edges[:, 1:] + t_edges[:, :-1])
         raw = _proposal_mlp(level, config).apply(
             {"params": params[f"proposal_{level}"]}, _proposal_points(rays, mids, config)
@@ -167,7 +151,7 @@ def forward(
         held = jax.lax.stop_gradient(weights)
         s_edges = sampling.sample_pdf(uniforms[level], s_edges, held, count + 1)
         s_edges = jax.lax.stop_gradient(jnp.sort(s_edges, axis=-1))
-    t_edges = spacing_to_t(s_edges, config)
+    t_edges = contraction.spacing_to_t(s_edges, config)
     mids = 0.5 * (t_edges[:, 1:] + t_edges[:, :-1])
     viewdirs_enc = viewdir_inputs(rays.viewdirs, config) if config.use_viewdirs else None
     points = networks.point_inputs(_points(rays, mids), config)
