@@ -132,3 +132,31 @@ def leaves_equal(a, b) -> bool:
     return len(leaves_a) == len(leaves_b) and all(
         np.array_equal(x, y) for x, y in zip(leaves_a, leaves_b, strict=True)
     )
+
+
+def train_on_a_grey_world(config: Config, rays, steps: int):
+    """Trains a fresh state `steps` steps on rays whose pixels are all grey 0.3, so the
+    model must fill every ray; asserts the loss is finite and falls by half, and that
+    a render of the first 48 rays is the same in chunks of 48 and of 16 and mostly
+    opaque. Returns (state, the last step's statistics, the 48-ray render)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxnerf.nerf import model
+    from jaxnerf.training import train_step
+
+    pixels = jnp.full((rays.origins.shape[0], 3), 0.3, jnp.float32)
+    state = train_step.init_state(config)
+    losses = []
+    for _ in range(steps):
+        state, stats = train_step.train_step(state, rays, pixels, config)
+        losses.append(float(stats["loss"]))
+    assert np.isfinite(losses).all() and losses[-1] < 0.5 * losses[0]
+    view = jax.tree.map(lambda x: x[:48], rays)
+    whole = model.render_image(state.model, view, config, 48)
+    pieces = model.render_image(state.model, view, config, 16)
+    for name in ("rgb", "depth", "acc"):
+        np.testing.assert_allclose(whole[name], pieces[name], rtol=1e-5, atol=1e-6)
+    assert float(whole["acc"].mean()) > 0.5  # It learned to fill the rays.
+    return state, stats, whole

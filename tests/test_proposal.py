@@ -11,10 +11,11 @@ import pytest
 
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
-from jaxnerf.nerf import contraction, model
+from jaxnerf.nerf import contraction
 from jaxnerf.nerf.rays import Rays, unit_vectors
 from jaxnerf.nerf.samplers import proposal, sampler_for
 from jaxnerf.training import train_step
+from tests.conftest import train_on_a_grey_world
 
 TINY = Config(
     sampler="proposal", encoding="hash", batch_size=64, proposal_samples=12, final_samples=6,
@@ -107,22 +108,10 @@ def test_distortion_loss_is_the_double_sum_of_its_definition():
 
 
 def test_the_proposal_sampler_trains_and_renders_the_same_in_any_chunk():
-    rays = _rays(512)
-    pixels = jnp.full((512, 3), 0.3, jnp.float32)  # A grey world: the model must fill it.
-    state = train_step.init_state(TINY)
-    assert set(state.params) == {"field", "proposal_0"} and state.sampler_state is None
-    losses = []
-    for _ in range(30):
-        state, stats = train_step.train_step(state, rays, pixels, TINY)
-        losses.append(float(stats["loss"]))
-    assert np.isfinite(losses).all() and losses[-1] < 0.5 * losses[0]
+    assert set(train_step.init_state(TINY).params) == {"field", "proposal_0"}
+    state, stats, whole = train_on_a_grey_world(TINY, _rays(512), 30)
+    assert state.sampler_state is None
     assert 0.0 <= float(stats["interlevel_loss"]) < 0.1
-    view = jax.tree.map(lambda x: x[:48], rays)
-    whole = model.render_image(state.model, view, TINY, 48)
-    pieces = model.render_image(state.model, view, TINY, 16)
-    for name in ("rgb", "depth", "acc"):
-        np.testing.assert_allclose(whole[name], pieces[name], rtol=1e-5, atol=1e-6)
-    assert float(whole["acc"].mean()) > 0.5  # It learned to fill the rays.
     evaluations = sampler_for(TINY).evaluations_per_ray(whole, TINY)
     assert np.all(evaluations == 12 + 6)
 
