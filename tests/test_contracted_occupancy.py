@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -44,17 +45,24 @@ def _all_steps(marched: ray_marching.Marched):
 def test_the_contracted_march_steps_evenly_in_s_and_its_steps_add_up_to_the_whole_ray():
     rays = _rays(6)
     occupied = jnp.ones((8**3,), bool)
-    marched = ray_marching.march(rays, occupied, CONFIG, None)
-    assert marched.keep.shape == (6, 65)
+
+    @jax.jit
+    def march():
+        marched = ray_marching.march(rays, occupied, CONFIG, None)
+        rows, steps = _all_steps(marched)
+        t = ray_marching.packed_distances(marched, rows, steps)
+        return marched.keep, t, ray_marching.step_lengths(marched, rows, steps)
+
+    keep, t, lengths = march()
+    assert keep.shape == (6, 65)
     # Every step with s < 1 is kept in an all-occupied grid: the first 64 of 65.
-    np.testing.assert_array_equal(np.asarray(marched.keep).sum(axis=1), 64)
-    rows, steps = _all_steps(marched)
-    t = ray_marching.packed_distances(marched, rows, steps).reshape(6, 65)
+    np.testing.assert_array_equal(np.asarray(keep).sum(axis=1), 64)
+    t = t.reshape(6, 65)
     s = (np.arange(65) + 0.5) / 64
     expected = contraction.spacing_to_t(jnp.asarray(np.minimum(s, 1.0), jnp.float32), CONFIG)
     np.testing.assert_allclose(t, np.broadcast_to(expected, (6, 65)), rtol=1e-6)
     # The kept steps' world lengths tile the ray from near to background_far.
-    lengths = np.asarray(ray_marching.step_lengths(marched, rows, steps)).reshape(6, 65)
+    lengths = np.asarray(lengths).reshape(6, 65)
     norms = np.linalg.norm(np.asarray(rays.directions), axis=-1)
     np.testing.assert_allclose(lengths[:, :64].sum(axis=1), norms * (100.0 - 1.0), rtol=1e-4)
     assert np.all(np.diff(lengths[:, 32:64], axis=1) > 0)  # Growing beyond far.
@@ -70,8 +78,9 @@ def test_a_constant_density_everywhere_gives_the_closed_form_opacity_in_training
 
     norms = np.linalg.norm(np.asarray(rays.directions), axis=-1)
     expected = 1.0 - np.exp(-sigma * norms * (100.0 - 1.0))  # exp of the summed steps
-    trained = ray_marching.train_pass(constant, rays, occupied, CONFIG, ray_marching.MarchDraws())
-    rendered = ray_marching.render_rounds(constant, rays, occupied, CONFIG)
+    draws = ray_marching.MarchDraws()
+    trained = jax.jit(lambda: ray_marching.train_pass(constant, rays, occupied, CONFIG, draws))()
+    rendered = jax.jit(lambda: ray_marching.render_rounds(constant, rays, occupied, CONFIG))()
     np.testing.assert_allclose(trained.acc, expected, rtol=1e-4)
     np.testing.assert_allclose(rendered.acc, expected, rtol=1e-4)
     np.testing.assert_allclose(trained.rgb, np.repeat(0.5 * expected[:, None], 3, 1), rtol=1e-4)
@@ -80,7 +89,7 @@ def test_a_constant_density_everywhere_gives_the_closed_form_opacity_in_training
 def test_the_grid_reads_the_field_at_world_points_and_leaves_the_corners_past_radius_two_empty():
     config = dataclasses.replace(CONFIG, encoding="hash", hash_levels=2, hash_log2_table_size=8,
                                  hash_finest_resolution=16)  # fmt: skip
-    params = train_step.init_state(config).params["field"]
+    params = occupancy.OCCUPANCY.init_params(jax.random.PRNGKey(0), config)["field"]
     contracted = jnp.asarray([[0.3, -0.2, 0.1], [1.2, 0.9, -0.5], [1.9, 1.9, 1.9]], jnp.float32)
     got = occupancy.grid_point_density(params, contracted, config)
     world = contraction.uncontract(contracted[:2], config.contraction_radius)

@@ -127,12 +127,14 @@ def test_a_random_background_shows_through_an_empty_field_and_not_through_opaque
     alpha[16:] = 1.0
     pixels = jnp.asarray(np.concatenate([colour * alpha, alpha], -1))
     key = jax.random.PRNGKey(3)
+    shapes = jax.eval_shape(lambda: sampler.init_params(key, TINY))
+    params = jax.tree.map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), shapes)
+    loss = jax.jit(sampler.group_loss, static_argnames=("config", "batch"))
     for white in (False, True):
         config = dataclasses.replace(TINY, random_background=True, white_background=white)
-        params = jax.tree.map(jnp.zeros_like, train_step.init_state(config).params)
         per_ray, per_group = sampler.draws(key, 32, 1, config)
         background = np.asarray(per_ray[1])
-        _, sums = sampler.group_loss(params, None, rays, pixels, per_ray, per_group, config, 32)
+        _, sums = loss(params, None, rays, pixels, per_ray, per_group, config=config, batch=32)
         expected = np.sum((background[16:] - colour[16:]) ** 2)
         np.testing.assert_allclose(float(sums["squared_error"]), expected, rtol=1e-5)
     # The samples' draws are those of a run without the background.
