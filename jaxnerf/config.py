@@ -192,6 +192,14 @@ class Config:
         "proposal networks to bound the final network's weights.",
         train_step_only=True,
     )
+    proposal_anneal_steps: int = _field(
+        0,
+        "Proposal sampler: over the first N steps the proposal histograms are raised to a "
+        "power rising from 0 (uniform: the final samples spread along the whole ray) to 1 "
+        "(nerfacto's annealing, slope 10); 0: off.",
+        minimum=0,
+        train_step_only=True,
+    )
     distortion_loss_weight: float = _field(
         0.0,
         "Proposal sampler: weight of mip-NeRF 360's distortion loss on the final weights "

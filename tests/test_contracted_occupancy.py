@@ -14,7 +14,6 @@ from jaxnerf.config import Config
 from jaxnerf.nerf import contraction, field_queries, ray_marching
 from jaxnerf.nerf.rays import Rays, unit_vectors
 from jaxnerf.nerf.samplers import occupancy, sampler_for
-from jaxnerf.training import train_step
 from tests.conftest import train_on_a_grey_world
 
 CONFIG = Config(

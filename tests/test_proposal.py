@@ -132,15 +132,33 @@ def test_a_random_background_shows_through_an_empty_field_and_not_through_opaque
     loss = jax.jit(sampler.group_loss, static_argnames=("config", "batch"))
     for white in (False, True):
         config = dataclasses.replace(TINY, random_background=True, white_background=white)
-        per_ray, per_group = sampler.draws(key, 32, 1, config)
+        per_ray, per_group = sampler.draws(key, 32, 1, config, jnp.asarray(0))
         background = np.asarray(per_ray[1])
         _, sums = loss(params, None, rays, pixels, per_ray, per_group, config=config, batch=32)
         expected = np.sum((background[16:] - colour[16:]) ** 2)
         np.testing.assert_allclose(float(sums["squared_error"]), expected, rtol=1e-5)
     # The samples' draws are those of a run without the background.
-    plain, _ = sampler.draws(key, 32, 1, TINY)
+    plain, _ = sampler.draws(key, 32, 1, TINY, jnp.asarray(0))
     for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(per_ray[0]), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_annealing_starts_from_a_uniform_histogram_and_ends_at_the_proposals_own():
+    config = dataclasses.replace(TINY, proposal_anneal_steps=100)
+    exponents = [float(proposal.anneal_exponent(jnp.asarray(k), config)) for k in (0, 50, 100, 400)]
+    np.testing.assert_allclose(exponents, [0.0, 10 * 0.5 / (9 * 0.5 + 1), 1.0, 1.0], rtol=1e-6)
+    # At exponent 0 the final samples are those of a uniform histogram, whatever the
+    # proposal network says: two networks give the same samples. At 1 they differ.
+    rays = _rays(16)
+    sampler = sampler_for(config)
+    first = sampler.init_params(jax.random.PRNGKey(0), config)
+    second = sampler.init_params(jax.random.PRNGKey(1), config)
+    draws = proposal._uniforms(jax.random.PRNGKey(2), 16, config)
+    run = jax.jit(lambda p, a: proposal.forward(p, rays, config, draws, a)[1]["s_edges"])
+    np.testing.assert_array_equal(run(first, jnp.asarray(0.0)), run(second, jnp.asarray(0.0)))
+    assert not np.allclose(run(first, jnp.asarray(1.0)), run(second, jnp.asarray(1.0)))
+    per_ray, anneal = sampler.draws(jax.random.PRNGKey(2), 16, 2, config, jnp.asarray(50))
+    np.testing.assert_allclose(anneal, [exponents[1]] * 2, rtol=1e-6)
 
 
 def test_contraction_is_refused_with_the_hierarchical_sampler():

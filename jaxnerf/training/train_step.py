@@ -157,6 +157,7 @@ def loss_and_grads(
     pixels: jnp.ndarray,
     config: Config,
     mesh: Any = None,
+    step: jax.Array | int = 0,
 ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray], Any]:
     """The sampler's loss against pixels [batch, C], its statistics and its gradient,
     computed group by group (Sampler.group_size).
@@ -167,12 +168,13 @@ def loss_and_grads(
     so there the grouping decides which rays fit). Only one group's activations are
     alive at a time: memory is bounded by the group, not the batch.
     mesh: the mesh the rays are split over (every group is split over it), or None.
+    step: the train step's number (Sampler.draws).
     Returns: loss, the sampler's statistics (Sampler.finish), gradients.
     """
     sampler = sampler_for(config)
     batch = pixels.shape[0]
     num_groups = batch // sampler.group_size(batch, config, 1 if mesh is None else mesh.size)
-    per_ray, per_group = sampler.draws(key, batch, num_groups, config)
+    per_ray, per_group = sampler.draws(key, batch, num_groups, config, jnp.asarray(step))
     grad_fn = jax.value_and_grad(sampler.group_loss, has_aux=True)
     if num_groups == 1:
         first = jax.tree.map(lambda x: x[0], per_group)
@@ -239,7 +241,7 @@ def train_step(
         state.sampler_state, state.params, state.step, state_key, config
     )
     loss, stats, grads = loss_and_grads(
-        state.params, sampler_state, render_key, rays, pixels, config, mesh
+        state.params, sampler_state, render_key, rays, pixels, config, mesh, state.step
     )
     stats.update(sampler.state_stats(sampler_state))
     updates, opt_state = make_optimizer(config).update(grads, state.opt_state, state.params)

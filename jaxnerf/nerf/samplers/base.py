@@ -106,10 +106,14 @@ class Sampler:
         """Rays per group of a batch of `batch` rays (grouping.group_size)."""
         return grouping.group_size(batch, config, self.samples_per_ray(config), num_devices)
 
-    def draws(self, key: jax.Array, batch: int, num_groups: int, config: Config) -> tuple:
+    def draws(
+        self, key: jax.Array, batch: int, num_groups: int, config: Config, step: jax.Array
+    ) -> tuple:
         """The step's randomness, drawn for the whole batch up front: (per_ray, a tree
         of [batch, ...] arrays split into groups with the rays; per_group, a tree of
-        [num_groups, ...] arrays, one row per group; either may be None)."""
+        [num_groups, ...] arrays, one row per group; either may be None). step: the
+        train step's number (scalar int32), for what changes with it (the proposal
+        sampler's annealing)."""
         raise NotImplementedError
 
     def group_loss(

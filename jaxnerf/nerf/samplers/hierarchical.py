@@ -138,7 +138,9 @@ class Hierarchical(Sampler):
     def step_evaluations_per_ray(self, stats: dict, config: Config) -> float:
         return float(self._evaluations(config))
 
-    def draws(self, key: jax.Array, batch: int, num_groups: int, config: Config) -> tuple:
+    def draws(
+        self, key: jax.Array, batch: int, num_groups: int, config: Config, step: jax.Array
+    ) -> tuple:
         return draw_noise(key, batch, config), None
 
     def group_loss(

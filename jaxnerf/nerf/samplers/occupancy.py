@@ -159,7 +159,9 @@ class Occupancy(Sampler):
     def samples_per_ray(self, config: Config) -> int:
         return config.samples_per_ray
 
-    def draws(self, key: jax.Array, batch: int, num_groups: int, config: Config) -> tuple:
+    def draws(
+        self, key: jax.Array, batch: int, num_groups: int, config: Config, step: jax.Array
+    ) -> tuple:
         """Per ray: the march's jitter [batch] and, with --random_background, a
         background colour [batch, 3]; per group: the key of its density noise."""
         jitter_key, noise_key, background_key = jax.random.split(key, 3)

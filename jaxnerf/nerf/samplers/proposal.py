@@ -35,6 +35,8 @@ PROPOSAL_FINEST = (128, 256)
 PROPOSAL_WIDTH = 16
 # Keeps the interlevel loss finite where the final weight is 0.
 _EPS = 1e-7
+# nerfacto's slope of the annealing (anneal_exponent).
+ANNEAL_SLOPE = 10.0
 
 
 def _points(rays: Rays, t: jnp.ndarray) -> jnp.ndarray:
@@ -124,12 +126,25 @@ def _first_edges(batch: int, jitter: jnp.ndarray | None, count: int) -> jnp.ndar
     return jnp.concatenate([edges[:, :1], inner, edges[:, -1:]], axis=-1)
 
 
+def anneal_exponent(step: jax.Array, config: Config) -> jax.Array:
+    """nerfacto's annealing of the proposal histograms: the power the weights are raised
+    to before resampling, b x / ((b - 1) x + 1) of the fraction x = step /
+    --proposal_anneal_steps (at most 1), b = ANNEAL_SLOPE: 0 at the first step (a
+    uniform histogram: the final samples spread along the whole ray), near 1 by a
+    third of the way, 1 after."""
+    x = jnp.clip(step.astype(jnp.float32) / config.proposal_anneal_steps, 0.0, 1.0)
+    return ANNEAL_SLOPE * x / ((ANNEAL_SLOPE - 1.0) * x + 1.0)
+
+
 def forward(
-    params: Params, rays: Rays, config: Config, draws: tuple | None = None
-) -> tuple[list, dict[str, jnp.ndarray]]:
+    params: Params, rays: Rays, config: Config, draws: tuple | None = None,
+    anneal: jax.Array | None = None,
+) -> tuple[list, dict[str, jnp.ndarray]]:  # fmt: skip
     """The proposal levels, then the final network, over rays [batch].
 
     draws: _uniforms' (training); None: the deterministic intervals of evaluation.
+    anneal: None, or the exponent (scalar) the proposal weights are raised to before
+      each resampling (anneal_exponent; training with --proposal_anneal_steps).
     Returns: ([(s_edges, weights) of each proposal], the final pass: {"s_edges",
       "weights", "rgb" [batch, 3], "acc", "depth", "disparity" [batch]}).
     """
@@ -149,6 +164,8 @@ def forward(
         count = config.final_samples if last else config.proposal_samples
         # sample_pdf passes no gradient to the histogram: the samples' places are fixed.
         held = jax.lax.stop_gradient(weights)
+        if anneal is not None:
+            held = held**anneal
         s_edges = sampling.sample_pdf(uniforms[level], s_edges, held, count + 1)
         s_edges = jax.lax.stop_gradient(jnp.sort(s_edges, axis=-1))
     t_edges = contraction.spacing_to_t(s_edges, config)
@@ -188,13 +205,19 @@ class ProposalSampler(Sampler):
     def samples_per_ray(self, config: Config) -> int:
         return config.proposal_levels * config.proposal_samples + config.final_samples
 
-    def draws(self, key: jax.Array, batch: int, num_groups: int, config: Config) -> tuple:
+    def draws(
+        self, key: jax.Array, batch: int, num_groups: int, config: Config, step: jax.Array
+    ) -> tuple:
         """Per ray: _uniforms' draws and, with --random_background, a background colour
-        [batch, 3] (its own key, so the samples' draws are those of a run without)."""
+        [batch, 3] (its own key, so the samples' draws are those of a run without); per
+        group, with --proposal_anneal_steps, the step's annealing exponent."""
         background = None
         if config.random_background:
             background = jax.random.uniform(jax.random.fold_in(key, 1), (batch, 3))
-        return (_uniforms(key, batch, config), background), None
+        anneal = None
+        if config.proposal_anneal_steps > 0:
+            anneal = jnp.full((num_groups,), anneal_exponent(step, config))
+        return (_uniforms(key, batch, config), background), anneal
 
     def group_loss(
         self, params: Params, state: Any, rays: Rays, pixels: jnp.ndarray, per_ray: tuple,
@@ -209,7 +232,7 @@ class ProposalSampler(Sampler):
           left part transparent would show the colour), whatever --white_background says.
         """
         draws, background = per_ray
-        proposals, final = forward(params, rays, config, draws)
+        proposals, final = forward(params, rays, config, draws, per_group)
         rgb = final["rgb"]
         if background is not None:
             if config.white_background:  # forward put white behind; take it away.
