@@ -94,7 +94,7 @@ def test_rendering_reads_none_of_the_train_step_only_fields(tiny_config, sampler
         grid_warmup_steps=4, grid_decay=0.5, samples_per_ray=3, cull_samples_per_ray=2,
         max_samples_per_ray=2, compaction="per_ray", train_piece_samples=4,
         hash_lr_mult=3.0, hash_adam_beta1=0.5, hash_adam_beta2=0.9, hash_adam_eps=1e-3,
-        interlevel_loss_weight=0.5, distortion_loss_weight=0.1,
+        interlevel_loss_weight=0.5, distortion_loss_weight=0.1, proposal_anneal_steps=5,
     )  # fmt: skip
     unchanged = [f for f in config_lib._TRAIN_STEP_ONLY if getattr(changed, f) == getattr(base, f)]
     assert unchanged == []
