@@ -72,30 +72,24 @@ def _read_photo(path: pathlib.Path) -> np.ndarray:
     return np.asarray(image[..., :3], np.float64)
 
 
-def _kept(count: int, wanted: int) -> np.ndarray:
-    if wanted <= 0 or wanted >= count:
-        return np.arange(count)
-    return reading.evenly_spaced(count, wanted)
-
-
 def write_scene(
     object_dir: pathlib.Path, photo: np.ndarray, out: pathlib.Path, radius: float,
     views: dict[str, int], supersample: int,
 ) -> dict:  # fmt: skip
     """Writes the composite scene; returns {split: views written} and the radius."""
-    if radius <= 0:
-        train = blender_reader.load_blender(object_dir, "train", white_background=False)
-        radius = 3.0 * float(np.mean(np.linalg.norm(train.camera_to_worlds[:, :3, 3], axis=-1)))
     written = {}
-    for split in SPLITS:
+    for split in SPLITS:  # Training first: its cameras give the default radius.
         meta = json.loads((object_dir / f"transforms_{split}.json").read_text())
         scene = blender_reader.load_blender(object_dir, split, white_background=False)
+        if radius <= 0:
+            centres = scene.camera_to_worlds[:, :3, 3]
+            radius = 3.0 * float(np.mean(np.linalg.norm(centres, axis=-1)))
         if scene.alpha is None or float(scene.alpha.min()) >= 1.0:
             raise DataError(
                 f"--object={object_dir}: the {split} images have no transparent pixels, "
                 "so nothing of a backdrop would show; give a scene with RGBA images."
             )
-        keep = _kept(len(scene.names), views.get(split, 0))
+        keep = reading.evenly_spaced_or_all(len(scene.names), views.get(split, 0))
         (out / split).mkdir(parents=True, exist_ok=True)
         height, width = scene.images.shape[1:3]
         frames = []

@@ -42,11 +42,7 @@ def thin_scene(scene: pathlib.Path, out: pathlib.Path, views: dict[str, int]) ->
         meta = json.loads(path.read_text())
         frames = meta.get("frames") or []
         wanted = views.get(split, 0)
-        indices = (
-            range(len(frames))
-            if wanted <= 0 or wanted >= len(frames)
-            else reading.evenly_spaced(len(frames), wanted).tolist()
-        )
+        indices = reading.evenly_spaced_or_all(len(frames), wanted).tolist()
         (out / split).mkdir(parents=True, exist_ok=True)
         new_frames = []
         for n, index in enumerate(indices):

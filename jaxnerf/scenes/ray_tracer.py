@@ -235,13 +235,19 @@ BACKDROP_FLOOR = (0.45, 0.36, 0.28)
 BACKDROP_WALL = (0.55, 0.68, 0.85)
 
 
+def sphere_exit_points(origins: np.ndarray, directions: np.ndarray, radius: float) -> np.ndarray:
+    """Where rays [N, 3] (origins inside, unit directions) leave the sphere of `radius`
+    about the origin: [N, 3]."""
+    b = np.einsum("ij,ij->i", origins, directions)
+    c = np.einsum("ij,ij->i", origins, origins) - radius**2
+    t = -b + np.sqrt(np.maximum(b * b - c, 0.0))  # The far root: c < 0 inside.
+    return origins + t[:, None] * directions
+
+
 def backdrop_color(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """The backdrop's colour [N, 3] where rays [N, 3] (origins inside the sphere, unit
     directions) leave its sphere of radius BACKDROP_RADIUS."""
-    b = np.einsum("ij,ij->i", origins, directions)
-    c = np.einsum("ij,ij->i", origins, origins) - BACKDROP_RADIUS**2
-    t = -b + np.sqrt(np.maximum(b * b - c, 0.0))  # The far root: c < 0 inside.
-    points = origins + t[:, None] * directions
+    points = sphere_exit_points(origins, directions, BACKDROP_RADIUS)
     noise = value_noise(points * BACKDROP_FREQUENCY)
     contrast = np.clip(0.5 + 2.5 * (noise - 0.5), 0.0, 1.0)
     height = np.clip(0.5 + points[:, 2] / (0.2 * BACKDROP_RADIUS), 0.0, 1.0)[:, None]
@@ -280,10 +286,7 @@ def photo_backdrop_color(
     longitude (about +z) and latitude mapped to the photo's columns and rows, tiled
     repeats[0] times around and repeats[1] times from pole to pole, mirrored at every
     seam (mirrored_repeat)."""
-    b = np.einsum("ij,ij->i", origins, directions)
-    c = np.einsum("ij,ij->i", origins, origins) - radius**2
-    t = -b + np.sqrt(np.maximum(b * b - c, 0.0))  # The far root: c < 0 inside.
-    points = origins + t[:, None] * directions
+    points = sphere_exit_points(origins, directions, radius)
     longitude = np.arctan2(points[:, 1], points[:, 0])  # (-pi, pi]
     latitude = np.arcsin(np.clip(points[:, 2] / radius, -1.0, 1.0))  # [-pi/2, pi/2]
     u = mirrored_repeat((longitude + np.pi) / (2.0 * np.pi) * repeats[0])

@@ -96,6 +96,14 @@ def evenly_spaced(total: int, num: int) -> np.ndarray:
     return (2 * i * (total - 1) + (num - 1)) // (2 * (num - 1))
 
 
+def evenly_spaced_or_all(total: int, wanted: int) -> np.ndarray:
+    """evenly_spaced(total, wanted), or every position when wanted is 0 or not below
+    total (a split thinned to `wanted` views, or kept whole)."""
+    if wanted <= 0 or wanted >= total:
+        return np.arange(total)
+    return evenly_spaced(total, wanted)
+
+
 def select_images(
     index: np.ndarray,
     image_index: np.ndarray | None = None,
