@@ -95,8 +95,15 @@ def test_a_stop_signal_outside_training_exits_130_without_a_traceback(capsys, si
         raise AssertionError("the signal did not stop the app")
 
     handler_before = signal.getsignal(signal.SIGTERM)
-    with pytest.raises(SystemExit) as stopped:
-        run_main(signalled, ["jaxnerf.eval"])
+    # Python turns SIGINT into KeyboardInterrupt only where it was not ignored at start,
+    # and a shell starts a background job with SIGINT ignored: give the test the
+    # handler of a process started in the foreground, wherever the suite runs.
+    interrupt_before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(SystemExit) as stopped:
+            run_main(signalled, ["jaxnerf.eval"])
+    finally:
+        signal.signal(signal.SIGINT, interrupt_before)
     assert stopped.value.code == 130
     name = signal.Signals(signum).name
     expected = f"jaxnerf: stopped by {name}; files written so far are kept.\n"
