@@ -90,14 +90,16 @@ def test_a_stop_signal_outside_training_exits_130_without_a_traceback(capsys, si
     from jaxnerf.errors import run_main
 
     def signalled(argv):
-        os.kill(os.getpid(), signum)
-        time.sleep(10)  # Python runs the handler between bytecodes: well before this ends.
+        # To this thread: a signal sent to the process may land on one of jax's threads,
+        # and then the main thread sleeps on, unwoken, and runs the handler only later.
+        signal.raise_signal(signum)
+        for _ in range(100):  # Python runs the handler between bytecodes: within a turn.
+            time.sleep(0.1)
         raise AssertionError("the signal did not stop the app")
 
     handler_before = signal.getsignal(signal.SIGTERM)
-    # Python turns SIGINT into KeyboardInterrupt only where it was not ignored at start,
-    # and a shell starts a background job with SIGINT ignored: give the test the
-    # handler of a process started in the foreground, wherever the suite runs.
+    # Python turns SIGINT into KeyboardInterrupt only where it was not ignored at start
+    # and no library has replaced its handler since: the test starts from Python's own.
     interrupt_before = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         with pytest.raises(SystemExit) as stopped:
