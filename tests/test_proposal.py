@@ -11,7 +11,7 @@ import pytest
 
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
-from jaxnerf.nerf import contraction
+from jaxnerf.nerf import contraction, grouping, model
 from jaxnerf.nerf.rays import Rays, unit_vectors
 from jaxnerf.nerf.samplers import proposal, sampler_for
 from jaxnerf.training import train_step
@@ -114,6 +114,34 @@ def test_the_proposal_sampler_trains_and_renders_the_same_in_any_chunk():
     assert 0.0 <= float(stats["interlevel_loss"]) < 0.1
     evaluations = sampler_for(TINY).evaluations_per_ray(whole, TINY)
     assert np.all(evaluations == 12 + 6)
+
+
+def test_renders_run_in_groups_of_eight_times_the_training_samples_with_the_same_pixels():
+    auto = dataclasses.replace(TINY, group_rays=0)
+    sampler = sampler_for(auto)
+    samples = sampler.samples_per_ray(auto)  # 18
+    assert sampler.group_size(1024, auto) == 512  # The largest divisor <= 12288 // 18.
+    assert sampler.render_group_size(4096, auto) == 4096  # <= 8 * 12288 // 18 = 5461.
+    assert sampler.render_group_size(4096, auto) * samples <= 8 * grouping.CPU_SAMPLES_PER_GROUP
+    # Parameters far from their initial zeros, so that every ray has colour and density.
+    state = train_step.init_state(auto)
+    leaves, tree = jax.tree.flatten(state.params)
+    keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
+    params = jax.tree.unflatten(
+        tree, [x + 0.2 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
+    )
+    trained = model.TrainedModel(params)
+    view = _rays(4096, seed=5)
+    render_grouped = model.render_image(trained, view, auto, 4096)  # One group.
+    in_512s = dataclasses.replace(auto, group_rays=512)
+    train_grouped = model.render_image(trained, view, in_512s, 4096)
+    assert float(np.std(render_grouped["rgb"])) > 0.05 and float(render_grouped["acc"].mean()) > 0.5
+    for name in ("rgb", "depth", "acc"):
+        # Equal up to float rounding, which the resampling turns into a larger change at
+        # the odd ray whose sample crosses from one interval into the next.
+        differ = ~np.isclose(render_grouped[name], train_grouped[name], rtol=1e-4, atol=1e-5)
+        assert differ.mean() < 0.005, (name, differ.mean())
+        np.testing.assert_allclose(render_grouped[name], train_grouped[name], rtol=0.05, atol=0.05)
 
 
 def test_a_random_background_shows_through_an_empty_field_and_not_through_opaque_pixels():

@@ -165,7 +165,7 @@ def test_auto_chunk_follows_free_memory(config, monkeypatch):
         num_chunks = -(-40000 // chunk)
         assert num_chunks * chunk - 40000 < 16 * num_chunks  # Padding below a group per chunk.
     # Without grouping (as on an accelerator) each ray's samples count against memory.
-    monkeypatch.setattr(grouping, "group_size", lambda batch, cfg, samples, devices=1: batch)
+    monkeypatch.setattr(grouping, "group_size", lambda batch, *_: batch)
     whole = model.auto_chunk(40000, big, num_devices=4)
     assert whole % 4 == 0 and whole < tight
 

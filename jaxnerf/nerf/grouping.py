@@ -19,10 +19,16 @@ from jaxnerf.config import Config
 CPU_SAMPLES_PER_GROUP = 12288
 
 
-def group_size(batch: int, config: Config, samples_per_ray: int, num_devices: int = 1) -> int:
+def group_size(
+    batch: int,
+    config: Config,
+    samples_per_ray: int,
+    num_devices: int = 1,
+    cpu_samples_per_group: int = CPU_SAMPLES_PER_GROUP,
+) -> int:
     """Rays per group when `batch` rays are processed group by group.
 
-    config.group_rays, or when it is 0: on a CPU about CPU_SAMPLES_PER_GROUP samples
+    config.group_rays, or when it is 0: on a CPU about cpu_samples_per_group samples
     per group (of samples_per_ray each); elsewhere the whole batch. The result divides
     the batch and is a multiple of num_devices (each group is split over the devices).
     """
@@ -30,7 +36,7 @@ def group_size(batch: int, config: Config, samples_per_ray: int, num_devices: in
     if target == 0:
         if jax.default_backend() != "cpu":
             return batch
-        target = max(1, CPU_SAMPLES_PER_GROUP // samples_per_ray)
+        target = max(1, cpu_samples_per_group // samples_per_ray)
     target = max(target, num_devices)
     fits = [g for g in range(num_devices, min(target, batch) + 1, num_devices) if batch % g == 0]
     return max(fits) if fits else batch

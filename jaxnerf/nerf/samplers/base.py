@@ -103,8 +103,21 @@ class Sampler:
         raise NotImplementedError
 
     def group_size(self, batch: int, config: Config, num_devices: int = 1) -> int:
-        """Rays per group of a batch of `batch` rays (grouping.group_size)."""
+        """Rays per group of a training batch of `batch` rays (grouping.group_size)."""
         return grouping.group_size(batch, config, self.samples_per_ray(config), num_devices)
+
+    # Samples per render group on a CPU (when --group_rays is 0): the training groups'
+    # by default.
+    cpu_render_samples_per_group: int = grouping.CPU_SAMPLES_PER_GROUP
+
+    def render_group_size(self, batch: int, config: Config, num_devices: int = 1) -> int:
+        """Rays per group of a render chunk of `batch` rays (grouping.group_size, at
+        cpu_render_samples_per_group samples a group on a CPU). How rays are grouped
+        in a render changes no ray's result, only the speed."""
+        return grouping.group_size(
+            batch, config, self.samples_per_ray(config), num_devices,
+            self.cpu_render_samples_per_group,
+        )  # fmt: skip
 
     def draws(
         self, key: jax.Array, batch: int, num_groups: int, config: Config, step: jax.Array
@@ -152,10 +165,10 @@ class Sampler:
         self, render_group: Any, rays: Rays, config: Config, mesh: Mesh | None
     ) -> dict[str, jnp.ndarray]:
         """render_group (rays [group] -> outputs) over a chunk, group after group
-        (group_size): one group's activations at a time stay in cache."""
+        (render_group_size): one group's activations at a time stay in cache."""
         num_devices = 1 if mesh is None else mesh.size
         batch = rays.origins.shape[0]
-        num_groups = batch // self.group_size(batch, config, num_devices)
+        num_groups = batch // self.render_group_size(batch, config, num_devices)
         if num_groups == 1:
             return render_group(rays)
         groups = grouping.to_groups(rays, num_groups, mesh)
@@ -166,7 +179,7 @@ class Sampler:
         most `largest` fit in `budget` bytes. This default is for samplers whose rays all
         take samples_per_ray samples, rendered by render_in_groups."""
         samples = self.samples_per_ray(config)
-        group = self.group_size(grouping.MAX_AUTO_CHUNK, config, num_devices)
+        group = self.render_group_size(grouping.MAX_AUTO_CHUNK, config, num_devices)
         if group < grouping.MAX_AUTO_CHUNK:  # Grouped (CPU): one group's activations at a time.
             return group, (budget - group * samples * render_sample_bytes(config)) // RAY_IO_BYTES
         # The whole chunk at once: every ray holds its samples' activations.

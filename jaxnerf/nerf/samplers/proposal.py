@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from jax.sharding import Mesh
 
 from jaxnerf.config import Config
-from jaxnerf.nerf import contraction, hash_encoding, networks, sampling, volume_rendering
+from jaxnerf.nerf import contraction, grouping, hash_encoding, networks, sampling, volume_rendering
 from jaxnerf.nerf.networks import Params, make_mlp, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
 from jaxnerf.nerf.samplers.base import Sampler
@@ -188,6 +188,12 @@ class ProposalSampler(Sampler):
     sums = ("loss", "squared_error", "interlevel", "distortion", "acc_sum", "acc_min",
             "acc_max")  # fmt: skip
     budget_fields = frozenset({"proposal_samples", "final_samples", "proposal_levels"})
+    # Render groups of 8 times the training groups' samples (2048 rays of unbounded_cpu's
+    # 44 samples): its hash fields' small layers keep a group in cache either way, and
+    # fewer groups spend less on the per-group work (the resampling, the loop) and use
+    # both cores better; unbounded_cpu's test views rendered in 0.82 to 0.89 of the
+    # time (docs/unbounded.md, "Render time"), with the same pixels to 1e-5.
+    cpu_render_samples_per_group = 8 * grouping.CPU_SAMPLES_PER_GROUP
 
     def network_names(self, config: Config) -> tuple[str, ...]:
         return ("field", *(f"proposal_{level}" for level in range(config.proposal_levels)))
