@@ -191,8 +191,8 @@ class ProposalSampler(Sampler):
     # Render groups of 8 times the training groups' samples (2048 rays of unbounded_cpu's
     # 44 samples): its hash fields' small layers keep a group in cache either way, and
     # fewer groups spend less on the per-group work (the resampling, the loop) and use
-    # both cores better; unbounded_cpu's test views rendered in 0.82 to 0.89 of the
-    # time (docs/unbounded.md, "Render time"), with the same pixels to 1e-5.
+    # both cores better: unbounded_cpu's test views render in 0.87 to 0.92 of the
+    # time (docs/unbounded.md, "Render time"), the same pixels to 1e-5.
     cpu_render_samples_per_group = 8 * grouping.CPU_SAMPLES_PER_GROUP
 
     def network_names(self, config: Config) -> tuple[str, ...]:
