@@ -113,7 +113,7 @@ class Sampler:
     def render_group_size(self, batch: int, config: Config, num_devices: int = 1) -> int:
         """Rays per group of a render chunk of `batch` rays (grouping.group_size, at
         cpu_render_samples_per_group samples a group on a CPU). How rays are grouped
-        in a render changes no ray's result, only the speed."""
+        in a render changes the speed and the float rounding, nothing else."""
         return grouping.group_size(
             batch, config, self.samples_per_ray(config), num_devices,
             self.cpu_render_samples_per_group,

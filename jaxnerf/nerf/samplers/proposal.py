@@ -192,7 +192,7 @@ class ProposalSampler(Sampler):
     # 44 samples): its hash fields' small layers keep a group in cache either way, and
     # fewer groups spend less on the per-group work (the resampling, the loop) and use
     # both cores better: unbounded_cpu's test views render in 0.87 to 0.92 of the
-    # time (docs/unbounded.md, "Render time"), the same pixels to 1e-5.
+    # time (docs/unbounded.md, "Render time"), the pixels the same up to rounding.
     cpu_render_samples_per_group = 8 * grouping.CPU_SAMPLES_PER_GROUP
 
     def network_names(self, config: Config) -> tuple[str, ...]:
