@@ -11,7 +11,7 @@ import pytest
 
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
-from jaxnerf.nerf import contraction, grouping, model
+from jaxnerf.nerf import contraction, model
 from jaxnerf.nerf.rays import Rays, unit_vectors
 from jaxnerf.nerf.samplers import proposal, sampler_for
 from jaxnerf.training import train_step
@@ -119,10 +119,11 @@ def test_the_proposal_sampler_trains_and_renders_the_same_in_any_chunk():
 def test_renders_run_in_groups_of_eight_times_the_training_samples_with_the_same_pixels():
     auto = dataclasses.replace(TINY, group_rays=0)
     sampler = sampler_for(auto)
-    samples = sampler.samples_per_ray(auto)  # 18
-    assert sampler.group_size(1024, auto) == 512  # The largest divisor <= 12288 // 18.
-    assert sampler.render_group_size(4096, auto) == 4096  # <= 8 * 12288 // 18 = 5461.
-    assert sampler.render_group_size(4096, auto) * samples <= 8 * grouping.CPU_SAMPLES_PER_GROUP
+    assert sampler.samples_per_ray(auto) == 18
+    # The same 4096 rays: training groups of the largest divisor <= 12288 // 18 = 682,
+    # render groups of the largest <= 8 * 12288 // 18 = 5461.
+    assert sampler.group_size(4096, auto) == 512
+    assert sampler.render_group_size(4096, auto) == 4096
     # Parameters far from their initial zeros, so that every ray has colour and density.
     state = train_step.init_state(auto)
     leaves, tree = jax.tree.flatten(state.params)

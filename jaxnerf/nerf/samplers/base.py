@@ -71,6 +71,9 @@ class Sampler:
     compactions: tuple[str, ...] = ()
     # Whether it is the paper's own sampler (whose rows the paper's tables hold).
     in_the_paper: bool = False
+    # Samples per render group on a CPU (when --group_rays is 0): the training groups'
+    # by default.
+    cpu_render_samples_per_group: int = grouping.CPU_SAMPLES_PER_GROUP
 
     # Parameters and state.
 
@@ -105,10 +108,6 @@ class Sampler:
     def group_size(self, batch: int, config: Config, num_devices: int = 1) -> int:
         """Rays per group of a training batch of `batch` rays (grouping.group_size)."""
         return grouping.group_size(batch, config, self.samples_per_ray(config), num_devices)
-
-    # Samples per render group on a CPU (when --group_rays is 0): the training groups'
-    # by default.
-    cpu_render_samples_per_group: int = grouping.CPU_SAMPLES_PER_GROUP
 
     def render_group_size(self, batch: int, config: Config, num_devices: int = 1) -> int:
         """Rays per group of a render chunk of `batch` rays (grouping.group_size, at
