@@ -7,10 +7,11 @@
 starts a head and --nodes - 1 more nodes (`ray start --block`, each its own process
 session, each with --cpus_per_node CPUs and one `sweep_slot` resource per CPU), runs
 the command with {address} replaced by the head's, prints its wall time, and stops
-every node it started by its session id. As root, the nodes and the command run in a
-network namespace that holds only loopback, so nothing they open is reachable from
-another machine (Ray binds every interface whatever --node-ip-address says); elsewhere
-the cluster listens where Ray binds it, guarded by a fresh token of its own. The tests
+every node it started by its session id. The nodes and the command run in a network
+namespace that holds only loopback (as root a network namespace, as any other user a
+user namespace around one), so nothing they open is reachable from another machine
+(Ray binds every interface whatever --node-ip-address says), with a fresh token of
+their own; where no namespace can be made it starts nothing and says why. The tests
 (tests/test_cluster_sweeps.py) start their clusters with LocalCluster too.
 """
 
@@ -31,15 +32,28 @@ import time
 
 from absl import app, flags
 
+from experiments.sweep import network
 from jaxnerf.errors import ConfigError, run_main
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 RAY = str(pathlib.Path(sys.executable).parent / "ray")
-_HOLDER = (
-    "import signal, sys; from experiments.sweep.ray_backend import enter_private_network; "
-    "sys.exit(3) if not enter_private_network() else None; print('ready', flush=True); "
-    "signal.pause()"
-)
+# Holds the namespace the nodes are started in: it makes it (a fresh, single-threaded
+# interpreter), says how, and waits to be killed.
+_HOLDER = """
+import signal, sys
+from experiments.sweep import network
+try:
+    how = network.enter_private_network()
+except (network.PrivateNetworkError, OSError) as e:
+    print("refused", e, flush=True)
+    sys.exit(3)
+print("ready", how, flush=True)
+signal.pause()
+"""
+
+
+class NoPrivateNetwork(RuntimeError):
+    """No loopback-only network namespace can be made on this machine."""
 
 
 def session_pids(sid: int) -> list[int]:
@@ -85,13 +99,12 @@ def stop_session(proc: subprocess.Popen) -> None:
 
 
 class LocalCluster:
-    """A head and nodes on this machine; `ns` prefixes a command to run it beside them
-    (in their network namespace, where there is one); `env` holds their token.
+    """A head and nodes on this machine, in a loopback-only network namespace; `ns`
+    prefixes a command to run it beside them, in that namespace; `env` holds their token.
+    Raises NoPrivateNetwork where no such namespace can be made, and RuntimeError where
+    the head does not start (having stopped what it started)."""
 
-    private_network: require the loopback-only namespace (RuntimeError without it).
-    """
-
-    def __init__(self, cpus_per_node: int = 1, private_network: bool = True):
+    def __init__(self, cpus_per_node: int = 1):
         self.cpus_per_node = cpus_per_node
         # Short: Ray's unix sockets live under it, and their paths are limited to 107.
         self.temp = pathlib.Path(tempfile.mkdtemp(prefix="jr", dir="/tmp"))
@@ -106,21 +119,31 @@ class LocalCluster:
             RAY_health_check_timeout_ms="1000",
             RAY_health_check_failure_threshold="3",
             RAY_BACKEND_LOG_LEVEL="error",
+            RAY_AUTH_MODE="token",
         )
+        self.env.pop("RAY_ADDRESS", None)
         self.nodes: dict[str, subprocess.Popen] = {}
         self.holder = subprocess.Popen(
             [sys.executable, "-c", _HOLDER], cwd=REPO_ROOT, stdout=subprocess.PIPE,
             text=True, start_new_session=True,
         )  # fmt: skip
-        self.ns: list[str] = []
-        if self.holder.stdout.readline().strip() == "ready":
-            self.ns = ["nsenter", f"--net=/proc/{self.holder.pid}/ns/net", "--"]
+        answer = self.holder.stdout.readline().strip()
+        pid = self.holder.pid
+        if answer == "ready a network namespace":
+            self.ns = ["nsenter", f"--net=/proc/{pid}/ns/net", "--"]
+        elif answer == "ready a user and network namespace":
+            self.ns = ["nsenter", f"--target={pid}", "--user", "--net", "--preserve-credentials",
+                       "--"]  # fmt: skip
         else:
-            self.holder.wait()
-            if private_network:
-                self.close()
-                raise RuntimeError("cannot make a network namespace (needs root: CAP_SYS_ADMIN)")
-        self.address = self._start_head()
+            self.close()
+            raise NoPrivateNetwork(
+                f"cannot make a loopback-only network namespace: {answer.removeprefix('refused ')}"
+            )
+        try:
+            self.address = self._start_head()
+        except BaseException:
+            self.close()
+            raise
 
     def _start(self, name: str, args: list[str], prefix: list[str]) -> subprocess.Popen:
         log = open(self.temp / f"{name}.log", "w")
@@ -191,14 +214,19 @@ def main(argv: list[str]) -> None:
         raise ConfigError('--command is required, e.g. --command="python -m experiments.sweep ..."')
     if FLAGS.nodes < 1 or FLAGS.cpus_per_node < 1:
         raise ConfigError("--nodes and --cpus_per_node must be >= 1.")
-    cluster = LocalCluster(FLAGS.cpus_per_node, private_network=False)
+    try:
+        cluster = LocalCluster(FLAGS.cpus_per_node)
+    except NoPrivateNetwork as e:
+        raise ConfigError(
+            f"experiments.ray_cluster {e}, and starts no cluster that other machines could "
+            "reach. Sweep with --backend=local (the same results on one machine) instead."
+        ) from None
     try:
         for i in range(1, FLAGS.nodes):
             cluster.add_node(f"node{i + 1}")
-        where = "a loopback-only network namespace" if cluster.ns else "this machine's network"
         print(
             f"{FLAGS.nodes} node(s) of {FLAGS.cpus_per_node} CPU(s) at {cluster.address}, "
-            f"in {where}",
+            "in a loopback-only network namespace",
             flush=True,
         )
         command = [part.replace("{address}", cluster.address) for part in command]

@@ -19,6 +19,7 @@ import os
 from absl import app, flags
 
 from jaxnerf.errors import ConfigError, run_main
+from jaxnerf.runs import attempt_fence
 from jaxnerf.runs.evaluation import LPIPS_WEIGHTS_ENV, evaluate_run
 from jaxnerf.runs.run_folder import define_run_flags, quiet_library_logs, restore_run_from_flags
 from jaxnerf.scenes import reading
@@ -42,6 +43,7 @@ def main(argv: list[str]) -> None:
     FLAGS = flags.FLAGS
     if FLAGS.max_images < 0:
         raise ConfigError(f"--max_images must be >= 0, got {FLAGS.max_images}.")
+    attempt_fence.install(FLAGS.train_dir)
     config, state = restore_run_from_flags()
     evaluate_run(
         config, state, FLAGS.split, FLAGS.chunk, FLAGS.max_images, FLAGS.lpips_weights or None

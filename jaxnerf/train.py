@@ -36,7 +36,14 @@ from jaxnerf import devices
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.nerf.samplers import sampler_for
-from jaxnerf.runs import checkpoints, guards, tensorboard_log, training_loop, validation_view
+from jaxnerf.runs import (
+    attempt_fence,
+    checkpoints,
+    guards,
+    tensorboard_log,
+    training_loop,
+    validation_view,
+)
 from jaxnerf.runs.evaluation import evaluate_run
 from jaxnerf.runs.run_config import prepare_train_dir
 from jaxnerf.runs.run_folder import quiet_library_logs
@@ -224,6 +231,8 @@ def evaluate_at_end(config: Config, state: train_step.TrainState) -> dict:
 def main(argv: list[str]) -> None:
     quiet_library_logs()
     config = resolve_config()
+    # A sweep's attempt of the run (jaxnerf/runs/attempt_fence.py): it writes only while current.
+    attempt_fence.install(config.train_dir)
     state = train(config)
     if config.eval_at_end:
         with devices.matmul_precision_scope(config):  # The precision the run trained with.

@@ -26,7 +26,7 @@ import time
 
 import pytest
 
-from experiments.ray_cluster import LocalCluster, kill_session, session_pids
+from experiments.ray_cluster import LocalCluster, NoPrivateNetwork, kill_session, session_pids
 from experiments.sweep.plan import prepare
 from experiments.sweep.report import TIMING_COLUMNS
 from jaxnerf.scenes import builtin as scene
@@ -51,9 +51,11 @@ SEEDS = "0,1"
 
 
 def _cluster() -> LocalCluster:
+    # The one reason to skip: no loopback-only namespace can be made here (never in CI).
+    # Any other failure to start fails the tests.
     try:
-        return LocalCluster(cpus_per_node=1, private_network=True)
-    except RuntimeError as e:
+        return LocalCluster(cpus_per_node=1)
+    except NoPrivateNetwork as e:
         if os.environ.get("CI"):
             pytest.fail(f"The Ray cluster tests {e}.")
         pytest.skip(str(e))
@@ -228,7 +230,7 @@ def test_a_ray_sweep_stopped_and_resumed_over_two_nodes_equals_the_local_one(
     again = _ray_sweep(inputs, cluster, sweep_dir)
     output = _finish(again)
     assert again.returncode == 0, output
-    assert "Ray: 2 node(s)" in output, output
+    assert re.search(r"Ray [0-9.]+: 2 node\(s\) of 127\.0\.0\.1:\d+, token authentication", output)
     assert _metrics_only(sweep_dir) == _metrics_only(local_sweep)
     for run in stopped:
         resumed = (run.run_dir / "train.log").read_text().split(" $ ")[-1]
@@ -328,7 +330,7 @@ def test_a_private_cluster_listens_on_loopback_and_keeps_its_token_to_itself(
     finally:
         kill_session(proc.pid)  # Whatever of the cluster the driver started is left.
     assert proc.returncode == 0, output
-    assert "private cluster on this machine, listening on 127.0.0.1 only" in output, output
+    assert "1 node(s) of a private cluster on this machine, listening on loopback only" in output
     assert "skipped, finished" in output and not list((sweep_dir / ".probe").iterdir())
     assert not (home / ".ray").exists()
     assert not left, left  # The driver stopped the cluster it started.

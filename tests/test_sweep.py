@@ -16,13 +16,15 @@ import signal
 import subprocess
 import sys
 import time
+import types
 
 import pytest
 
 from experiments.sweep.axes import parse_grid, parse_seeds, parse_sets, parse_variants
 from experiments.sweep.base import read_base
 from experiments.sweep.plan import NOT_HASHED, Plan, Run, prepare
-from experiments.sweep.ray_backend import import_ray, parse_resources
+from experiments.sweep.ray_backend import parse_resources
+from experiments.sweep.ray_connect import import_ray
 from experiments.sweep.report import TIMING_COLUMNS, write_results
 from experiments.sweep.results import collect_results
 from experiments.sweep.runner import LocalBackend, Sweeper
@@ -839,6 +841,24 @@ def test_the_ray_backend_without_ray_says_how_to_install_it(monkeypatch):
         import_ray()
     message = str(caught.value)
     assert "pip install -e '.[ray]'" in message and "\n" not in message
+
+
+@pytest.mark.parametrize("version, refused", [("2.60.1", True), ("2.9.3", True),
+                                              ("2.61.0", False), ("2.62.0rc1", False)])  # fmt: skip
+def test_a_ray_without_token_authentication_on_every_cluster_is_refused(
+    monkeypatch, version, refused
+):
+    """Ray before 2.61 starts clusters that anyone who reaches their ports can use: the
+    sweep stops with one line naming the release it needs."""
+    monkeypatch.setitem(sys.modules, "ray", types.SimpleNamespace(__version__=version))
+    if not refused:
+        assert import_ray().__version__ == version
+        return
+    with pytest.raises(ConfigError) as caught:
+        import_ray()
+    message = str(caught.value)
+    assert "Ray 2.61 or later" in message and f"this is Ray {version}" in message
+    assert "\n" not in message
 
 
 def test_ray_resources_parse_and_name_the_flag_on_errors():

@@ -10,9 +10,13 @@ import datetime
 import os
 import pathlib
 import shlex
+import signal
 import subprocess
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
+
+from jaxnerf.runs.attempt_fence import STALE_EXIT_CODE
 
 # Driver variables a run on another node gets too: they decide what XLA compiles and
 # where its cache is, so runs on every node compute the same bits as the driver would.
@@ -20,6 +24,32 @@ FORWARDED_PREFIXES = ("JAX_", "XLA_", "JAXNERF_")
 
 # A child's lines the sweep repeats as progress.
 PROGRESS_PREFIXES = ("step ", "[eval")
+
+# What a child starts as: pins itself to its cores, arms its parent-death signal, then
+# executes the command. Both callers of Popen run threads (a Ray worker, the driver's
+# thread pool), where a preexec_fn is unsafe; this runs in the child's own interpreter.
+# PR_SET_PDEATHSIG fires when the thread that started the child ends: in both callers
+# that thread waits for the child, so it fires when their process dies.
+_LAUNCHER = """
+import ctypes, ctypes.util, os, signal, sys
+cores, parent, command = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
+if cores:
+    os.sched_setaffinity(0, [int(core) for core in cores.split(",")])
+if parent:
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    if libc.prctl(1, signal.SIGKILL) != 0 or os.getppid() != parent:
+        sys.exit("the process that started this child is gone")
+os.execv(command[0], command)
+"""
+
+
+def launcher(cores: Sequence[int] = (), die_with_parent: bool = False) -> list[str]:
+    """The prefix that starts a command through the launcher: pinned to cores (none
+    given: where it may run now), and killed (SIGKILL) when the process starting it
+    dies, with die_with_parent."""
+    parent = os.getpid() if die_with_parent else 0
+    pinned = ",".join(map(str, cores))
+    return [sys.executable, "-I", "-S", "-c", _LAUNCHER, pinned, str(parent)]
 
 
 def child_env(sweep_dir: pathlib.Path, base: Mapping[str, str] | None = None) -> dict[str, str]:
@@ -60,23 +90,28 @@ def run_logged(
     cwd: str | None = None,
     pass_fds: Sequence[int] = (),
     new_session: bool = True,
-    preexec_fn: Callable[[], None] | None = None,
+    launch: Sequence[str] = (),
     start: Callable[[Callable[[], subprocess.Popen]], subprocess.Popen | None] | None = None,
     on_start: Callable[[subprocess.Popen], None] | None = None,
     on_line: Callable[[str], None] | None = None,
+    may_write: Callable[[], bool] | None = None,
 ) -> tuple[int, float]:
     """Runs command with its output appended to log_path; (exit code, seconds).
 
-    start, when given, is handed the function that starts the process and calls it
-    (under a lock of the caller's, say), or returns None to refuse the start because a
-    stop request came first: run_logged then returns (130, 0.0). on_start sees the
-    process once it runs, on_line every output line (the log gets them all).
+    launch: what the command is started through (launcher()'s prefix); the log names
+    the command alone. start, when given, is handed the function that starts the
+    process and calls it (under a lock of the caller's, say), or returns None to refuse
+    the start because a stop request came first: run_logged then returns (130, 0.0).
+    on_start sees the process once it runs, on_line every output line (the log gets them
+    all). may_write is asked before each write to the log: once it says no (another
+    attempt owns the run), the child is killed and nothing more is written; the exit
+    code is then attempt_fence's STALE_EXIT_CODE.
     """
     began = time.monotonic()
 
     def popen() -> subprocess.Popen:
         return subprocess.Popen(
-            list(command),
+            [*launch, *command],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
@@ -84,7 +119,6 @@ def run_logged(
             cwd=cwd,
             start_new_session=new_session,
             pass_fds=tuple(pass_fds),
-            preexec_fn=preexec_fn,
         )
 
     proc = start(popen) if start else popen()
@@ -93,17 +127,27 @@ def run_logged(
     # Opened once the child runs (its output waits in the pipe until read below), so
     # that a refused start leaves no attempt in the log.
     with open(log_path, "a") as log:
-        log.write(log_header(command, where))
-        log.flush()
+        fenced = may_write is not None and not may_write()
+        if not fenced:
+            log.write(log_header(command, where))
+            log.flush()
         if on_start:
             on_start(proc)
         assert proc.stdout is not None
         try:
-            for line in proc.stdout:
+            if fenced:
+                proc.send_signal(signal.SIGKILL)
+            for line in proc.stdout if not fenced else ():
+                fenced = fenced or (may_write is not None and not may_write())
+                if fenced:
+                    proc.send_signal(signal.SIGKILL)
+                    break
                 log.write(line)
                 log.flush()
                 if on_line and line.startswith(PROGRESS_PREFIXES):
                     on_line(line.rstrip())
         finally:
             returncode = proc.wait()
+    if fenced:
+        returncode = STALE_EXIT_CODE
     return returncode, time.monotonic() - began

@@ -6,14 +6,17 @@ which plans the sweep, runs it and writes the results.
 
 from __future__ import annotations
 
+import os
 import shlex
 import sys
 
 from absl import flags, logging
 
+from experiments.sweep import network
 from experiments.sweep.locks import SweepLease
 from experiments.sweep.plan import Plan, prepare
-from experiments.sweep.ray_backend import RayBackend, RayOptions, import_ray, parse_resources
+from experiments.sweep.ray_backend import RayBackend, RayOptions, parse_resources
+from experiments.sweep.ray_connect import import_ray
 from experiments.sweep.report import write_results
 from experiments.sweep.runner import Sweeper
 from experiments.sweep.state import is_finished, write_json
@@ -76,7 +79,8 @@ def define_flags() -> None:
         "ray_address",
         "local",
         "--backend=ray: the cluster (host:port, or auto for the one `ray start` made "
-        "here), or local: a private cluster on this machine for the sweep's lifetime.",
+        "here), or local: a private cluster on this machine for the sweep's lifetime, "
+        "in a loopback-only network namespace (refused where none can be made).",
     )
     flags.DEFINE_float(
         "ray_cpus_per_run", 2, "--backend=ray: CPU cores of one run (its XLA threads)."
@@ -89,8 +93,8 @@ def define_flags() -> None:
     flags.DEFINE_integer(
         "ray_max_retries",
         3,
-        "--backend=ray: times a run whose node is lost is started again elsewhere "
-        "(from its checkpoint); a run that fails by itself is not retried.",
+        "--backend=ray: times a run is started again (from its checkpoint) when Ray "
+        "loses its node or worker process; a run that fails by itself is not retried.",
     )
     flags.DEFINE_string(
         "ray_resources",
@@ -134,6 +138,24 @@ def _run(
         backend.close()
 
 
+def _enter_private_network() -> None:
+    """--ray_address=local: this process executed again inside a loopback-only network
+    namespace, before it does anything else (making one needs a single-threaded process,
+    which a fresh interpreter is). Returns once inside, or once one was refused (the
+    backend then says why)."""
+    if network.loopback_only() or network.STATE_VARIABLE in os.environ:
+        return
+    main_module = sys.modules.get("__main__")
+    spec = getattr(main_module, "__spec__", None)
+    if spec is None or spec.name != "experiments.sweep.__main__":
+        raise ConfigError(
+            "--ray_address=local starts its cluster in a network namespace of its own, "
+            "for which the sweep executes itself again: run it as `python -m experiments.sweep`."
+        )
+    sys.stdout.flush()
+    network.private_exec(sys.orig_argv[1:])
+
+
 def main(argv: list[str]) -> None:
     FLAGS = flags.FLAGS
     if not FLAGS["verbosity"].present:
@@ -148,6 +170,8 @@ def main(argv: list[str]) -> None:
             "--parallel and --cpus_per_run are the local backend's: on Ray, give each run "
             "--ray_cpus_per_run cores and the cluster runs as many as fit."
         )
+    if FLAGS.backend == "ray" and FLAGS.ray_address == "local" and not FLAGS.dry_run:
+        _enter_private_network()
     ray_options = _ray_options(FLAGS) if FLAGS.backend == "ray" else None
     plan = prepare(
         sweep_dir=FLAGS.sweep_dir,

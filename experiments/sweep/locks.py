@@ -13,9 +13,10 @@ The rule (docs/sweeps.md, "On a cluster"):
   local disk and across the processes of one node; on NFS it is only as good as the
   server's lock manager, and some mounts (nolock, many FUSE bucket mounts) grant it to
   everyone. There it is a second line behind the lease, not the guarantee.
-- CPU slots (Ray): a run given N CPUs of a node takes N free cores by flock on
-  node-local files and is pinned to them, so that runs sharing a node do not share
-  cores while others idle.
+- CPU slots: a run given N CPUs of a node takes N free cores by flock on node-local
+  files and is pinned to them, so that runs sharing a node do not share cores while
+  others idle. The files are each user's own ($XDG_RUNTIME_DIR/jaxnerf-cpu-slots, else
+  /tmp/jaxnerf-<uid>/cpu-slots, made 0700): another user's cannot lock a run out.
 """
 
 from __future__ import annotations
@@ -138,9 +139,33 @@ class SweepLease:
             self.held = False
 
 
+def cpu_slot_folder() -> pathlib.Path:
+    """This user's folder of CPU-slot files, made 0700 where missing; one error where it
+    exists but another user owns it or others may write into it."""
+    runtime = os.environ.get("XDG_RUNTIME_DIR", "")
+    if runtime and os.path.isdir(runtime) and os.access(runtime, os.W_OK):
+        folders = [pathlib.Path(runtime) / "jaxnerf-cpu-slots"]
+    else:
+        own = pathlib.Path(tempfile.gettempdir()) / f"jaxnerf-{os.getuid()}"
+        folders = [own, own / "cpu-slots"]
+    for folder in folders:
+        try:
+            folder.mkdir(mode=0o700, exist_ok=True)
+            info = folder.lstat()
+        except OSError as e:
+            raise ConfigError(f"Cannot make the CPU-slot folder {folder} ({e}).") from None
+        if info.st_uid != os.getuid() or info.st_mode & 0o022 or not folder.is_dir():
+            raise ConfigError(
+                f"The CPU-slot folder {folder} is not this user's own (owner uid "
+                f"{info.st_uid}, mode {info.st_mode & 0o777:o}): remove it, or set "
+                "XDG_RUNTIME_DIR to a folder of your own."
+            )
+    return folders[-1]
+
+
 class CpuSlots:
     """N cores of this node taken for one run: free ones first, by flock on files in
-    <tmp>/jaxnerf-cpu-slots/, held until close() and by the child that inherits fds."""
+    cpu_slot_folder(), held until close() and by the child that inherits fds."""
 
     def __init__(self, count: int, directory: pathlib.Path | None = None):
         allowed = sorted(os.sched_getaffinity(0))
@@ -148,13 +173,12 @@ class CpuSlots:
         if count >= len(allowed) or fcntl is None:
             self.cores = allowed
             return
-        directory = directory or pathlib.Path(tempfile.gettempdir()) / "jaxnerf-cpu-slots"
-        directory.mkdir(parents=True, exist_ok=True)
+        directory = directory or cpu_slot_folder()
         taken: list[int] = []
         for core in allowed:
             if len(taken) == count:
                 break
-            fd = os.open(directory / f"cpu{core}.lock", os.O_RDWR | os.O_CREAT, 0o666)
+            fd = os.open(directory / f"cpu{core}.lock", os.O_RDWR | os.O_CREAT, 0o600)
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:

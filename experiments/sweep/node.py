@@ -8,8 +8,6 @@ this module by value, so a node needs jaxnerf installed but not this checkout.
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import json
 import os
 import pathlib
@@ -18,13 +16,17 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from typing import Any
 
-from experiments.sweep.child import child_env, run_logged
-from experiments.sweep.locks import CpuSlots, RunLock
+from experiments.sweep.child import child_env, launcher, run_logged
+from experiments.sweep.locks import CpuSlots
+from jaxnerf.runs import attempt_fence
 
 PROBE_DIR = ".probe"
-_PR_SET_PDEATHSIG = 1
+# A running child whose task hears nothing from the driver's stop board for this long
+# is asked to checkpoint and stop, as a stop request would.
+BOARD_SILENCE_SECONDS = 60.0
 
 
 def _node_id() -> str:
@@ -65,33 +67,17 @@ def probe(sweep_dir: str, token: str, cwd: str, paths: list[str]) -> dict[str, A
     return result
 
 
-def _die_with_parent_fn(cores: list[int]):
-    """The child's preexec function: pinned to its cores, and killed when the Ray worker
-    that started it dies (its node lost), so that a retried run never has an orphan
-    still training in its folder."""
-    libc_name = ctypes.util.find_library("c")
-    libc = ctypes.CDLL(libc_name, use_errno=True) if libc_name else None
-
-    def preexec() -> None:
-        os.sched_setaffinity(0, cores)
-        if libc is not None and sys.platform.startswith("linux"):
-            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-
-    return preexec
-
-
 def _machine_record(env: dict[str, str], cwd: str, cores: list[int]) -> dict[str, Any] | None:
     """devices.machine() as a child with the run's environment and cores sees it."""
     code = "import json; from jaxnerf import devices; print(json.dumps(devices.machine()))"
     try:
         out = subprocess.run(
-            [sys.executable, "-c", code],
+            [*launcher(cores), sys.executable, "-c", code],
             env=env,
             cwd=cwd,
             capture_output=True,
             text=True,
             timeout=120,
-            preexec_fn=lambda: os.sched_setaffinity(0, cores),
         )
         return json.loads(out.stdout.strip().splitlines()[-1])
     except (OSError, ValueError, IndexError, subprocess.SubprocessError):
@@ -100,56 +86,59 @@ def _machine_record(env: dict[str, str], cwd: str, cores: list[int]) -> dict[str
 
 def run_child(spec: dict[str, Any], board: Any) -> dict[str, Any]:
     """Runs one child of a run (spec: command, log, run_dir, sweep_dir, cwd, cpus, env,
-    node_names) on this node; {'returncode', 'seconds', 'busy', 'started', 'node',
+    node_names, attempt) on this node; {'returncode', 'seconds', 'started', 'node',
     'machine'}. board is the driver's StopBoard: each stop request it counts becomes a
-    SIGTERM to the child (the first makes a trainer checkpoint and exit)."""
+    SIGTERM to the child (the first makes a trainer checkpoint and exit). The driver
+    holds the run's lock; this attempt writes into the run folder only while it is the
+    run's current one (jaxnerf/runs/attempt_fence.py), and so does its child."""
     node = describe_node(_node_id(), spec["node_names"])
-    run_dir = pathlib.Path(spec["cwd"]) / spec["run_dir"]
-    result: dict[str, Any] = {"busy": False, "started": False, "node": node, "machine": None}
-    with RunLock(run_dir) as lock:
-        if not lock.acquired:
-            return {**result, "busy": True, "returncode": 1, "seconds": 0.0}
-        slots = CpuSlots(spec["cpus"])
-        try:
-            return _run_pinned(spec, board, node, result, lock.fd, slots)
-        finally:
-            slots.close()
+    result: dict[str, Any] = {"started": False, "node": node, "machine": None}
+    slots = CpuSlots(spec["cpus"])
+    try:
+        return _run_pinned(spec, board, node, result, slots)
+    finally:
+        slots.close()
 
 
 def _run_pinned(
-    spec: dict[str, Any],
-    board: Any,
-    node: dict[str, str],
-    result: dict[str, Any],
-    lock_fd: int,
+    spec: dict[str, Any], board: Any, node: dict[str, str], result: dict[str, Any],
     slots: CpuSlots,
-) -> dict[str, Any]:
-    """run_child's work once the run's lock and its cores are held."""
+) -> dict[str, Any]:  # fmt: skip
+    """run_child's work once its cores are held."""
     import ray
 
     cwd = spec["cwd"]
+    run_dir = pathlib.Path(cwd) / spec["run_dir"]
+    attempt = int(spec["attempt"])
     env = child_env(pathlib.Path(cwd) / spec["sweep_dir"], os.environ)
     env.update(spec["env"])
+    env[attempt_fence.ATTEMPT_VARIABLE] = str(attempt)
     # Ray sets OMP_NUM_THREADS to the task's CPUs; XLA sizes its pools by the
-    # affinity set below, which is what makes the thread count N.
+    # affinity the launcher sets, which is what makes the thread count N.
     command = [sys.executable, *spec["command"][1:]]
     where = f"node {node_label(node)}, cores {','.join(map(str, slots.cores))}"
     watching = threading.Event()
 
     def start(popen):
+        # Fails closed: a board that cannot be asked may hold a stop request.
         try:
             stopping = ray.get(board.requests.remote(), timeout=30) > 0
-        except Exception:  # No board to ask: the driver is gone or unreachable.
-            stopping = False
+        except Exception:
+            stopping = True
         return None if stopping else popen()
 
     def watch(proc: subprocess.Popen) -> None:
-        seen = 0
+        seen, heard = 0, time.monotonic()
         while not watching.wait(0.5):
             try:
                 requests = ray.get(board.requests.remote(), timeout=10)
-            except Exception:  # The driver is gone: Ray ends this task soon.
-                continue
+                heard = time.monotonic()
+            except Exception:
+                requests = seen
+                if time.monotonic() - heard > BOARD_SILENCE_SECONDS:
+                    # No word from the driver for so long: stop as it would ask.
+                    requests = seen + 1
+                    heard = time.monotonic()
             for _ in range(requests - seen):
                 try:
                     proc.send_signal(signal.SIGTERM)
@@ -168,16 +157,17 @@ def _run_pinned(
             env=env,
             where=where,
             cwd=cwd,
-            pass_fds=(lock_fd, *slots.fds),
+            pass_fds=slots.fds,
             # In the node's session, so that the node's processes lost together
-            # take the trainer with them.
+            # take the trainer with them; and killed when this worker dies.
             new_session=False,
-            preexec_fn=_die_with_parent_fn(slots.cores),
+            launch=launcher(slots.cores, die_with_parent=True),
             start=start,
             on_start=on_start,
+            may_write=lambda: attempt_fence.is_current(run_dir, attempt),
         )
     finally:
         watching.set()
-    if returncode != 0 and result["started"]:
+    if returncode not in (0, attempt_fence.STALE_EXIT_CODE) and result["started"]:
         result["machine"] = _machine_record(env, cwd, slots.cores)
     return {**result, "returncode": returncode, "seconds": seconds}

@@ -1,57 +1,48 @@
 """The Ray backend: each run's child process as a Ray task on the node Ray picks.
 
-The driver (this process) still plans, decides what each run needs and writes every
-record and report; Ray only places the children. A task runs the same command as the
-local backend (experiments/sweep/node.py's run_child), with its output appended to the
-run's log on storage every node sees, which the driver reads as it grows for the
-progress lines. A task whose node is lost is retried elsewhere by Ray
-(--ray_max_retries), and the retried trainer resumes from the run's newest checkpoint;
-a child that exits with an error is an answer, not a fault, and is not retried.
+The driver (this process) still plans, decides what each run needs, holds each run's
+lock and writes every record and report; Ray only places the children. A task runs the
+same command as the local backend (experiments/sweep/node.py's run_child), with its
+output appended to the run's log on storage every node sees, which the driver reads as
+it grows for the progress lines.
 
-Ray is an optional extra (`pip install -e '.[ray]'`): it is imported only here, only
+Attempts. The driver, not Ray, starts a run again when Ray reports that its attempt's
+process or node was lost (a lost or cut-off node, a crashed worker, Ray's memory
+monitor), up to --ray_max_retries times; the new attempt resumes from the run's newest
+checkpoint. Before each attempt the driver records its number in the run folder
+(jaxnerf/runs/attempt_fence.py), and the attempt's task and trainer write into the
+folder only while that number is current: a node that was only cut off and wakes up
+later writes nothing. A child that exits with an error is an answer, not a fault, and is
+not retried.
+
+Joining or starting the cluster is experiments/sweep/ray_connect.py's. Ray is an
+optional extra (`pip install -e '.[ray]'`): it is imported only there and here, only
 when --backend=ray asks for it.
 """
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import dataclasses
-import fcntl
 import os
 import pathlib
 import secrets
-import shutil
 import socket
-import struct
-import sys
-import tempfile
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
 from experiments.sweep import node as node_tasks
-from experiments.sweep.child import (
-    PROGRESS_PREFIXES,
-    child_env,
-    forwarded_env,
-    header_where,
-)
+from experiments.sweep import ray_connect
+from experiments.sweep.child import PROGRESS_PREFIXES, child_env, forwarded_env, header_where
+from experiments.sweep.locks import RunLock
 from experiments.sweep.plan import Plan, Run
 from experiments.sweep.runner import ChildResult
 from jaxnerf.errors import ConfigError
+from jaxnerf.runs import attempt_fence
 
-INSTALL_HINT = "--backend=ray needs Ray: pip install -e '.[ray]'"
-_CLONE_NEWNET = 0x40000000
-_SIOCGIFFLAGS, _SIOCSIFFLAGS, _IFF_UP = 0x8913, 0x8914, 0x1
-
-
-def import_ray() -> Any:
-    try:
-        import ray
-    except ImportError:
-        raise ConfigError(f"{INSTALL_HINT} (it is not installed).") from None
-    return ray
+# The board's answer to a stop request: past this, the running tasks are cancelled.
+BOARD_SECONDS = 5.0
 
 
 def parse_resources(spec: str) -> dict[str, float]:
@@ -72,22 +63,22 @@ def parse_resources(spec: str) -> dict[str, float]:
     return resources
 
 
-def enter_private_network() -> bool:
-    """Moves this process into a network namespace of its own with only loopback up, so
-    that the cluster it starts listens on 127.0.0.1 alone (Ray binds every interface
-    whatever --node-ip-address says). Needs CAP_SYS_ADMIN (root); False where refused.
-    Call it before any thread starts: namespaces belong to the calling thread."""
-    libc_name = ctypes.util.find_library("c")
-    if not libc_name or not sys.platform.startswith("linux"):
-        return False
-    libc = ctypes.CDLL(libc_name, use_errno=True)
-    if libc.unshare(_CLONE_NEWNET) != 0:
-        return False
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        request = struct.pack("16sH14x", b"lo", 0)
-        flags = struct.unpack("16sH14x", fcntl.ioctl(s.fileno(), _SIOCGIFFLAGS, request))[1]
-        fcntl.ioctl(s.fileno(), _SIOCSIFFLAGS, struct.pack("16sH14x", b"lo", flags | _IFF_UP))
-    return True
+def retry_reason(error: BaseException, exceptions: Any, node_alive: bool | None) -> str | None:
+    """Why an attempt ended without an answer, where Ray's error says that its process
+    or node was lost (another attempt may succeed); None for any other error.
+
+    exceptions: ray.exceptions. node_alive: whether the attempt's node is still in the
+    cluster (None: unknown), which tells a lost node from a crashed worker.
+    """
+    if isinstance(error, exceptions.OutOfMemoryError):
+        return "Ray's memory monitor killed its worker (out of memory)"
+    if isinstance(error, exceptions.NodeDiedError | exceptions.LocalRayletDiedError):
+        return "its node was lost"
+    if isinstance(error, exceptions.WorkerCrashedError):
+        if node_alive is False:
+            return "its node was lost"
+        return "its Ray worker process died (its node lives)"
+    return None
 
 
 @dataclasses.dataclass
@@ -115,17 +106,15 @@ class _StopBoard:
         return self.count
 
 
-class _NoDriverLock:
-    """The Ray backend's hold(): the task takes the run's flock on its node."""
+@dataclasses.dataclass
+class _Attempt:
+    """How one attempt of a run went: the task's answer, or the error Ray gave instead;
+    its seconds from its start on a node; the node id it started on ('' before)."""
 
-    acquired = True
-    fd = -1
-
-    def __enter__(self) -> _NoDriverLock:
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        pass
+    answer: dict[str, Any] | None
+    error: BaseException | None
+    seconds: float
+    node_id: str
 
 
 class RayBackend:
@@ -136,40 +125,24 @@ class RayBackend:
     def __init__(self, plan: Plan, options: RayOptions):
         self.plan = plan
         self.options = options
-        self.ray = import_ray()
+        self.ray = ray_connect.import_ray()
         self.env = forwarded_env(child_env(plan.sweep_dir))
         self.cwd = os.getcwd()
         self.node_names: dict[str, str] = {}
-        self.private_network = False
         self._lock = threading.Lock()
-        self._running = 0
+        self._running: dict[str, Any] = {}  # Run name -> the ref of its running attempt.
+        self._stopping = False
+        self._private: ray_connect.PrivateCluster | None = None
         self.board = None
         self.task = None
-        self._token_dir = ""
 
     # -- the cluster ----------------------------------------------------------------
 
     def connect(self) -> str:
         """Joins (or, for 'local', starts) the cluster; a line saying which."""
         ray = self.ray
-        quiet = dict(log_to_driver=False, logging_level="ERROR", configure_logging=True)
         address = self.options.address
-        # Ray's C++ parts log warnings to stderr (how it found its address, ...).
-        os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "error")
-        try:
-            if address == "local":
-                self.private_network = enter_private_network()
-                self._private_token()
-                ray.init(
-                    include_dashboard=False,
-                    _node_ip_address="127.0.0.1",
-                    **quiet,
-                )
-            else:
-                ray.init(address=address, **quiet)
-        except Exception as e:  # Ray's own errors name the problem; keep them one line.
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise ConfigError(f"--ray_address={address}: cannot connect to Ray: {first}") from None
+        self._private = ray_connect.connect(ray, address)
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         # Shipped by value, so that nodes need jaxnerf installed but not this checkout.
@@ -183,39 +156,26 @@ class RayBackend:
         # task's stop channel with it.
         here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
         self.board = ray.remote(num_cpus=0)(_StopBoard).options(scheduling_strategy=here).remote()
+        # Ray retries nothing itself: the driver numbers and starts every attempt.
         self.task = ray.remote(node_tasks.run_child).options(
             num_cpus=self.options.cpus_per_run,
             num_gpus=self.options.gpus_per_run,
             resources=self.options.resources or None,
-            max_retries=self.options.max_retries,
+            max_retries=0,
             retry_exceptions=False,
         )
-        where = "a private cluster on this machine" if address == "local" else address
-        network = ""
-        if address == "local":
-            network = (
-                ", listening on 127.0.0.1 only (a network namespace of its own)"
-                if self.private_network
-                else ", listening where Ray binds (no namespace of its own: not root)"
-            )
+        where = (
+            "a private cluster on this machine, listening on loopback only (a network "
+            "namespace of its own)"
+            if address == "local"
+            else address
+        )
         gpus = self.options.gpus_per_run
         return (
-            f"Ray: {len(nodes)} node(s) of {where}{network}; each run "
-            f"{self.options.cpus_per_run} CPU(s), {gpus:g} GPU(s)"
+            f"Ray {ray.__version__}: {len(nodes)} node(s) of {where}, token authentication; "
+            f"each run {self.options.cpus_per_run} CPU(s), {gpus:g} GPU(s)"
             + (f", {self.options.resources}" if self.options.resources else "")
         )
-
-    def _private_token(self) -> None:
-        """A token of its own for the private cluster (Ray's token authentication), in
-        a folder only this user reads, so that it neither reads nor writes ~/.ray."""
-        if "RAY_AUTH_TOKEN" in os.environ or "RAY_AUTH_TOKEN_PATH" in os.environ:
-            return
-        self._token_dir = tempfile.mkdtemp(prefix="jaxnerf-ray-")
-        path = pathlib.Path(self._token_dir) / "auth_token"
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(secrets.token_hex(32))
-        os.environ["RAY_AUTH_TOKEN_PATH"] = str(path)
 
     def _fits(self, node: dict[str, Any]) -> bool:
         """Whether a node has the resources one run asks for (so runs may land there)."""
@@ -251,45 +211,50 @@ class RayBackend:
         }
         problems = []
         for node_id, ref in refs.items():
-            label = node_tasks.node_label(
-                {"id": node_id, "name": self.node_names.get(node_id, ""), "host": "?"}
-            )
-            try:
-                report = ray.get(ref, timeout=120)
-            except Exception as e:
-                problems.append(f"node {label}: the probe task failed ({type(e).__name__})")
-                continue
-            label = node_tasks.node_label(
-                {"id": node_id, "name": self.node_names.get(node_id, ""), **report}
-            )
-            mine = self.plan.sweep_dir / node_tasks.PROBE_DIR / node_id
-            try:
-                seen = mine.read_text() == token
-            except OSError:
-                seen = False
-            if report["cwd_missing"]:
-                problems.append(f"node {label} has no folder {self.cwd}")
-            elif report["error"]:
-                problems.append(f"node {label} {report['error']}")
-            elif not seen:
-                problems.append(
-                    f"node {label} wrote its probe into another {self.plan.sweep_dir} "
-                    "than this driver sees"
-                )
-            if report["missing"]:
-                problems.append(f"node {label} has no {', '.join(report['missing'])}")
-            mine.unlink(missing_ok=True)
+            problems += self._probe_problems(node_id, ref, token)
         if problems:
             raise ConfigError(
                 "The sweep folder must be on storage every node sees at the same path "
                 f"(a shared filesystem): {'; '.join(problems)}. Nothing was trained."
             )
 
+    def _probe_problems(self, node_id: str, ref: Any, token: str) -> list[str]:
+        """What one node's probe found wrong (nothing: [])."""
+        label = node_tasks.node_label(
+            {"id": node_id, "name": self.node_names.get(node_id, ""), "host": "?"}
+        )
+        try:
+            report = self.ray.get(ref, timeout=120)
+        except Exception as e:
+            return [f"node {label}: the probe task failed ({type(e).__name__})"]
+        label = node_tasks.node_label(
+            {"id": node_id, "name": self.node_names.get(node_id, ""), **report}
+        )
+        mine = self.plan.sweep_dir / node_tasks.PROBE_DIR / node_id
+        try:
+            seen = mine.read_text() == token
+        except OSError:
+            seen = False
+        problems = []
+        if report["cwd_missing"]:
+            problems.append(f"node {label} has no folder {self.cwd}")
+        elif report["error"]:
+            problems.append(f"node {label} {report['error']}")
+        elif not seen:
+            problems.append(
+                f"node {label} wrote its probe into another {self.plan.sweep_dir} "
+                "than this driver sees"
+            )
+        if report["missing"]:
+            problems.append(f"node {label} has no {', '.join(report['missing'])}")
+        mine.unlink(missing_ok=True)
+        return problems
+
     def close(self) -> None:
         self.ray.shutdown()
-        if self._token_dir:
-            shutil.rmtree(self._token_dir, ignore_errors=True)
-            os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
+        if self._private is not None:
+            self._private.close()
+            self._private = None
 
     # -- the Backend protocol ---------------------------------------------------------
 
@@ -297,14 +262,27 @@ class RayBackend:
         # Every run is submitted at once; Ray queues those the cluster has no room for.
         return len(plan.runs)
 
-    def hold(self, run: Run) -> _NoDriverLock:
-        return _NoDriverLock()
+    def hold(self, run: Run) -> RunLock:
+        # The driver's lock, as locally: taken before anything is written into the
+        # folder, and held while any attempt of the run may be running.
+        return RunLock(run.run_dir)
 
     def interrupt(self, first: bool) -> int:
-        if self.board is not None:
-            self.board.request.remote()
         with self._lock:
-            return self._running
+            self._stopping = True
+            running = dict(self._running)
+        try:
+            self.ray.get(self.board.request.remote(), timeout=BOARD_SECONDS)
+        except Exception:
+            # The board cannot be reached: stop the tasks rather than let them train
+            # on. Their trainers die with their workers; each run resumes from its
+            # newest checkpoint.
+            for ref in running.values():
+                try:
+                    self.ray.cancel(ref, force=True)
+                except Exception:
+                    pass
+        return len(running)
 
     def call(
         self,
@@ -314,7 +292,67 @@ class RayBackend:
         held: Any,
         on_line: Callable[[str], None],
     ) -> ChildResult:
-        ray = self.ray
+        seconds: list[float] = []
+        attempt = attempt_fence.read_attempt(run.run_dir)
+        reason = ""
+        try:
+            for number in range(1, self.options.max_retries + 2):
+                attempt += 1
+                attempt_fence.write_attempt(
+                    run.run_dir, attempt, driver=f"{socket.gethostname()}:{os.getpid()}"
+                )
+                outcome = self._attempt(run, command, log_path, attempt, number, reason, on_line)
+                seconds.append(outcome.seconds)
+                if outcome.answer is not None:
+                    return self._result(outcome.answer, seconds)
+                reason = self._retry_reason(outcome)
+                if reason is None or number > self.options.max_retries or self._stopping:
+                    break
+        finally:
+            with self._lock:
+                self._running.pop(run.name, None)
+        error = outcome.error
+        text = str(error).strip()
+        # Retries spent, or a fault no retry mends: written where the sweep reports a
+        # failure's last line.
+        with open(log_path, "a") as log:
+            log.write(
+                f"# Ray gave up on the task after {len(seconds)} attempt(s): "
+                f"{type(error).__name__}: {text.splitlines()[-1] if text else ''}\n"
+            )
+        return ChildResult(1, sum(seconds), attempt_seconds=seconds)
+
+    def _retry_reason(self, outcome: _Attempt) -> str | None:
+        alive = None
+        if outcome.node_id:
+            nodes = {n["NodeID"]: n.get("Alive", False) for n in self.ray.nodes()}
+            alive = nodes.get(outcome.node_id, False)
+        return retry_reason(outcome.error, self.ray.exceptions, alive)
+
+    @staticmethod
+    def _result(answer: dict[str, Any], seconds: list[float]) -> ChildResult:
+        if not answer["started"]:
+            return ChildResult(130, 0.0, started=False)
+        return ChildResult(
+            answer["returncode"],
+            sum(seconds),
+            node=answer["node"],
+            machine=answer["machine"],
+            attempt_seconds=seconds,
+        )
+
+    def _attempt(
+        self,
+        run: Run,
+        command: list[str],
+        log_path: pathlib.Path,
+        attempt: int,
+        number: int,
+        reason: str,
+        on_line: Callable[[str], None],
+    ) -> _Attempt:
+        """Runs attempt number `number` of the run's child (the run's attempt `attempt`)
+        as a task and follows its log until it ends."""
         spec = {
             "command": command,
             "log": os.path.relpath(log_path, self.cwd),
@@ -324,52 +362,42 @@ class RayBackend:
             "cpus": max(1, int(round(self.options.cpus_per_run))),
             "env": self.env,
             "node_names": self.node_names,
+            "attempt": attempt,
         }
-        offset = log_path.stat().st_size if log_path.exists() else 0
+        tail = _LogTail(log_path, log_path.stat().st_size if log_path.exists() else 0)
         ref = self.task.remote(spec, self.board)
-        tail = _LogTail(log_path, offset)
-        attempts = 0
-        counted = False
+        with self._lock:
+            self._running[run.name] = ref
+        began, node_id = None, ""
+        while True:
+            done, _ = self.ray.wait([ref], timeout=0.5)
+            for line in tail.new_lines():
+                where = header_where(line)
+                if where is not None and began is None:
+                    began = time.monotonic()
+                    node_id = self._node_id(where)
+                    on_line(
+                        f"running on {where}"
+                        if number == 1
+                        else f"restarted on {where} (attempt {number}: {reason})"
+                    )
+                elif line.startswith(PROGRESS_PREFIXES):
+                    on_line(line)
+            if done:
+                break
+        seconds = 0.0 if began is None else time.monotonic() - began
         try:
-            while True:
-                done, _ = ray.wait([ref], timeout=0.5)
-                for line in tail.new_lines():
-                    where = header_where(line)
-                    if where is not None:
-                        attempts += 1
-                        if attempts == 1:
-                            on_line(f"running on {where}")
-                            with self._lock:
-                                self._running += 1
-                                counted = True
-                        else:
-                            on_line(f"restarted on {where} (attempt {attempts}: its node was lost)")
-                    elif line.startswith(PROGRESS_PREFIXES):
-                        on_line(line)
-                if done:
-                    break
-            try:
-                answer = ray.get(ref)
-            except Exception as e:
-                # Retries spent, or the cluster gone: a fault, written where the sweep
-                # reports a failure's last line.
-                reason = str(e).strip().splitlines()[-1] if str(e).strip() else ""
-                with open(log_path, "a") as log:
-                    log.write(f"# Ray gave up on the task: {type(e).__name__}: {reason}\n")
-                return ChildResult(1, 0.0)
-        finally:
-            if counted:
-                with self._lock:
-                    self._running -= 1
-        if not answer["started"] and not answer["busy"]:
-            return ChildResult(130, 0.0, started=False)
-        return ChildResult(
-            answer["returncode"],
-            answer["seconds"],
-            busy=answer["busy"],
-            node=answer["node"],
-            machine=answer["machine"],
-        )
+            answer = self.ray.get(ref)
+        except Exception as e:
+            return _Attempt(None, e, seconds, node_id)
+        return _Attempt(answer, None, answer.get("seconds", seconds), node_id)
+
+    def _node_id(self, where: str) -> str:
+        """The node id a log header's place names ('node NAME (3f2a91c0 on host), ...')."""
+        for node_id in self.node_names:
+            if f"({node_id[:8]} on " in where:
+                return node_id
+        return ""
 
 
 class _LogTail:

@@ -25,7 +25,7 @@ from concurrent import futures
 from typing import Any, Protocol
 
 from experiments.run_folders import is_finite_number, newest_test_metrics
-from experiments.sweep.child import child_env, run_logged
+from experiments.sweep.child import child_env, launcher, run_logged
 from experiments.sweep.locks import CpuSlots, RunLock
 from experiments.sweep.plan import Plan, Run
 from experiments.sweep.state import (
@@ -44,7 +44,8 @@ from jaxnerf import devices
 class ChildResult:
     """How one child process went: its exit code and seconds; busy when another process
     held the run's lock where the child was to start, started False when a stop request
-    came first (no child ran either way); the node and machine it ran on."""
+    came first (no child ran either way); the node and machine it ran on. On a cluster
+    seconds sum the child's attempts, attempt_seconds lists them (None: one attempt)."""
 
     returncode: int
     seconds: float
@@ -52,6 +53,7 @@ class ChildResult:
     started: bool = True
     node: dict[str, Any] | None = None
     machine: dict[str, Any] | None = None
+    attempt_seconds: list[float] | None = None
 
 
 class Backend(Protocol):
@@ -125,7 +127,7 @@ class LocalBackend:
                 env=self.env,
                 where=f"cores {','.join(map(str, slots.cores))}" if slots else "",
                 pass_fds=(held.fd, *(slots.fds if slots else ())),
-                preexec_fn=(lambda: os.sched_setaffinity(0, slots.cores)) if slots else None,
+                launch=launcher(slots.cores) if slots else (),
                 start=start,
                 on_start=proc_box.append,
                 on_line=on_line,
@@ -284,8 +286,11 @@ class Sweeper:
             return "busy" if result.busy else "not started"
         returncode = result.returncode
         eval_seconds = _evaluation_seconds(run.run_dir) if returncode == 0 else 0.0
-        # Every attempt counts towards the run's train time, a stopped one too.
+        # Every attempt counts towards the run's train time, a stopped one too, and so
+        # does each attempt on a cluster that a lost node ended.
         status["train_seconds"] = status.get("train_seconds", 0.0) + result.seconds - eval_seconds
+        if result.attempt_seconds is not None:
+            status["attempt_seconds"] = status.get("attempt_seconds", []) + result.attempt_seconds
         status["trained"] = returncode == 0
         self._record_where(status, result, run)
         if returncode == 0:

@@ -31,6 +31,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from jaxnerf.errors import TrainingError
+from jaxnerf.runs import attempt_fence
 from jaxnerf.training.train_step import TrainState
 
 CORRUPT_DIR = "checkpoints_corrupt"
@@ -189,6 +190,7 @@ class Checkpointer:
         step = int(state.step)
         if step in self._manager.all_steps():
             return
+        attempt_fence.check(f"the checkpoint of step {step}")
         metadata = {_METADATA_KEY: {"digest": state_digest(state), **(info or {})}}
         try:
             self._manager.save(
@@ -221,6 +223,7 @@ class Checkpointer:
         old = steps[: max(0, len(steps) - self.keep)]
         if not old:
             return
+        attempt_fence.check("the pruning of old checkpoints")
         deleting = self.train_dir / _DELETING_DIR
         deleting.mkdir(exist_ok=True)
         for step in old:
@@ -304,6 +307,7 @@ class Checkpointer:
 
     def move_all(self, destination: pathlib.Path) -> None:
         """Moves the whole checkpoints folder to `destination` and starts an empty one."""
+        attempt_fence.check(f"the move of {self.directory}")
         self._manager.close()
         destination.parent.mkdir(parents=True, exist_ok=True)
         if self.directory.exists():

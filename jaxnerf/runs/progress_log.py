@@ -11,7 +11,7 @@ import time
 
 from jaxnerf.config import Config
 from jaxnerf.errors import TrainingError
-from jaxnerf.runs import tensorboard_log
+from jaxnerf.runs import attempt_fence, tensorboard_log
 
 
 class MetricsLog:
@@ -24,6 +24,7 @@ class MetricsLog:
     def append(self, row: dict) -> None:
         if not self.enabled:
             return
+        attempt_fence.check(f"a row of {self.path.name}")
         try:
             with open(self.path, "a") as f:
                 f.write(json.dumps(row) + "\n")
@@ -49,6 +50,7 @@ class MetricsLog:
                 kept.append(line)
         if kept == lines:
             return
+        attempt_fence.check(f"the rewrite of {self.path.name}")
         tmp = self.path.with_name(self.path.name + ".tmp")
         try:
             tmp.write_text("".join(line + "\n" for line in kept))
@@ -61,6 +63,7 @@ class MetricsLog:
 
     def move_to(self, destination: pathlib.Path) -> None:
         if self.enabled and self.path.exists():
+            attempt_fence.check(f"the move of {self.path.name}")
             destination.parent.mkdir(parents=True, exist_ok=True)
             os.replace(self.path, destination)
 

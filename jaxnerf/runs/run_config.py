@@ -11,6 +11,7 @@ from jaxnerf import devices
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 from jaxnerf.nerf.samplers import sampler_for
+from jaxnerf.runs import attempt_fence
 
 
 def _resolved(path: str) -> str:
@@ -87,6 +88,7 @@ def prepare_train_dir(config: Config) -> None:
     try:
         # The permission to change fields belongs to this command, not to the run, and
         # so does the viewer beside it.
+        attempt_fence.check(str(config_path))
         command_only = dict(allow_config_change=False, viewer=False, viewer_port=Config.viewer_port)
         dataclasses.replace(config, **command_only).save(config_path)
     except OSError as e:

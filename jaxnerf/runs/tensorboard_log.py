@@ -30,6 +30,7 @@ import time
 import numpy as np
 
 from jaxnerf.errors import ConfigError, TrainingError
+from jaxnerf.runs import attempt_fence
 
 FOLDER = "tensorboard"
 INSTALL = "pip install -e '.[tensorboard]'"
@@ -68,6 +69,7 @@ class TensorBoardLog:
         already reading them (purge_step)."""
         if not self.enabled:
             return
+        attempt_fence.check(f"TensorBoard event files in {self.directory}")
         self.close()
         tensorboardx = require_tensorboardx()
         # A NaN is a value here (rays/s of a window with no timed step, a skipped step's
@@ -95,6 +97,7 @@ class TensorBoardLog:
         """Writes each value as the scalar <prefix>/<name> at step, to disk at once."""
         if self._writer is None:
             return
+        attempt_fence.check("TensorBoard scalars")
         for name, value in values.items():
             self._writer.add_scalar(f"{prefix}/{name}", float(value), step)
         self._writer.flush()
@@ -103,6 +106,7 @@ class TensorBoardLog:
         """Writes image, [H, W, 3] uint8, at step, to disk at once."""
         if self._writer is None:
             return
+        attempt_fence.check("a TensorBoard image")
         self._writer.add_image(tag, image, step, dataformats="HWC")
         self._writer.flush()
 
@@ -110,6 +114,7 @@ class TensorBoardLog:
         """Closes the writer and moves the folder (an abandoned attempt's) aside."""
         self.close()
         if self.enabled and self.directory.exists():
+            attempt_fence.check(f"the move of {self.directory}")
             destination.parent.mkdir(parents=True, exist_ok=True)
             os.replace(self.directory, destination)
 

@@ -22,6 +22,7 @@ from jaxnerf.export.images import depth_colors, to_uint8
 from jaxnerf.metrics import image_quality
 from jaxnerf.nerf import model
 from jaxnerf.nerf.rays import Rays
+from jaxnerf.runs import attempt_fence
 from jaxnerf.scenes import datasets, reading
 
 FOLDER = "val"
@@ -87,6 +88,7 @@ def panel_path(train_dir: str | os.PathLike, step: int) -> pathlib.Path:
 
 def write_panel(path: pathlib.Path, image: np.ndarray) -> None:
     """Writes the PNG whole or not at all (a temporary file, then a rename)."""
+    attempt_fence.check(str(path))
     tmp = path.with_name(path.name + ".tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
