@@ -29,6 +29,7 @@ import pytest
 from experiments.ray_cluster import LocalCluster, NoPrivateNetwork, kill_session, session_pids
 from experiments.sweep.plan import prepare
 from experiments.sweep.report import TIMING_COLUMNS
+from jaxnerf.runs.attempt_fence import STALE_EXIT_CODE, read_attempt
 from jaxnerf.scenes import builtin as scene
 from tests.test_sweep import TINY_BASE
 
@@ -262,42 +263,145 @@ def test_a_node_that_sees_another_sweep_folder_stops_the_sweep(inputs, cluster):
     assert not (sweep_dir / "sweep.lock").exists()
 
 
+def _training_on(proc: subprocess.Popen, sweep_dir: pathlib.Path, node: str) -> pathlib.Path:
+    """The folder of a run that trains past a checkpoint on the named node (waits)."""
+    deadline = time.monotonic() + 180
+    while True:
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.monotonic() < deadline, f"no run trained on node {node}"
+        for log in sweep_dir.glob("*/train.log"):
+            if f"on node {node} (" in log.read_text() and _training(log.parent):
+                return log.parent
+        time.sleep(0.02)
+
+
+def _attempt_headers(run_dir: pathlib.Path) -> list[str]:
+    log = (run_dir / "train.log").read_text()
+    return [line for line in log.splitlines() if line.startswith("# ") and " $ " in line]
+
+
+def _check_retried(run_dir, output, local_sweep, sweep_dir, first: str, reason: str) -> None:
+    """The run's two attempts (on `first`, then on any node, resumed from a checkpoint,
+    for `reason`), both timed, and the seed-0 results of the local backend, bit for bit."""
+    (rows,) = _metrics_only(sweep_dir, ("results.csv",)).values()
+    (local_rows,) = _metrics_only(local_sweep, ("results.csv",)).values()
+    assert rows == [row for row in local_rows if row["seed"] == "0"], output
+    headers = _attempt_headers(run_dir)
+    log = (run_dir / "train.log").read_text()
+    assert len(headers) == 2 and f"on node {first} (" in headers[0], log
+    # The second attempt resumed from a checkpoint: no run trained twice from step 0.
+    assert "Resumed from" in log.split(headers[1])[1], log
+    assert re.search(rf"restarted on node \w+ \(.*\(attempt 2: {re.escape(reason)}\)", output)
+    status = json.loads((run_dir / "sweep_run.json").read_text())
+    # Every attempt counts towards the train time, the lost one too.
+    lost, last = status["attempt_seconds"]
+    assert lost > 0 and last > 0, status
+    assert status["train_seconds"] == pytest.approx(lost + last - status["eval_seconds"])
+    assert json.loads((run_dir / "attempt.json").read_text())["attempt"] == 2
+
+
 def test_a_lost_node_loses_nothing(inputs, cluster, local_sweep):
-    """SIGKILL to every process of the second node while it trains a run: Ray starts the
-    task again on the head, the trainer resumes from the run's checkpoint, and the
-    results are the uninterrupted sweep's, bit for bit."""
+    """SIGKILL to every process of the second node while it trains a run: the driver
+    starts the run again on the head, the trainer resumes from the run's checkpoint, and
+    the results are the uninterrupted sweep's, bit for bit."""
     sweep_dir = inputs["root"] / "ray_lost"
     proc = _ray_sweep(inputs, cluster, sweep_dir, seeds="0")  # A run on each node.
-    deadline = time.monotonic() + 180
-    victim = None
     try:
-        while victim is None:
-            assert proc.poll() is None, proc.stdout.read()
-            assert time.monotonic() < deadline, "no run trained on the second node"
-            for log in sweep_dir.glob("*/train.log"):
-                run_dir = log.parent
-                if "on node second" in log.read_text() and _training(run_dir):
-                    victim = run_dir
-            time.sleep(0.02)
-        assert _training(victim), "the run finished before the kill"
+        victim = _training_on(proc, sweep_dir, "second")
         cluster.lose("second")
         output = _finish(proc, timeout=300)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 0, output
-    (rows,) = _metrics_only(sweep_dir, ("results.csv",)).values()
-    (local_rows,) = _metrics_only(local_sweep, ("results.csv",)).values()
-    assert rows == [row for row in local_rows if row["seed"] == "0"], output
-    log = (victim / "train.log").read_text()
-    attempts = [line for line in log.splitlines() if line.startswith("# ") and " $ " in line]
-    assert len(attempts) == 2 and "on node second" in attempts[0], log
-    assert "on node head" in attempts[1], log
-    # The second attempt resumed from a checkpoint: no run trained twice from step 0.
-    assert "Resumed from" in log.split(attempts[1])[1], log
-    assert "restarted on node head" in output and "its node was lost" in output, output
+    _check_retried(victim, output, local_sweep, sweep_dir, "second", "its node was lost")
+    assert "on node head" in _attempt_headers(victim)[1]
     status = json.loads((victim / "sweep_run.json").read_text())
     assert status["node"]["name"] == "head"
+
+
+def _process_state(pid: int) -> tuple[str, int]:
+    """(state letter, exit status as waitpid reports it) of a process, from /proc."""
+    fields = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return fields[0], int(fields[49])
+
+
+def test_a_partitioned_node_writes_nothing_after_its_run_is_retried(inputs, cluster, local_sweep):
+    """SIGSTOP to every process of a node while it trains a run (a node cut off, not
+    dead): Ray declares it dead and the driver starts the run again elsewhere as attempt
+    2. The stale trainer, continued alone while its node stays stopped, exits at its
+    next write without writing (code 75); the rest of the node, continued, writes
+    nothing either; the results are the local backend's, bit for bit."""
+    cluster.add_node("cut")  # The test before lost the second node.
+    sweep_dir = inputs["root"] / "ray_partition"
+    proc = _ray_sweep(inputs, cluster, sweep_dir, seeds="0")
+    node_pids = []
+    try:
+        victim = _training_on(proc, sweep_dir, "cut")
+        node_pids = session_pids(cluster.nodes["cut"].pid)
+        for pid in node_pids:
+            os.kill(pid, signal.SIGSTOP)
+        deadline = time.monotonic() + 120
+        while read_attempt(victim) < 2:
+            assert time.monotonic() < deadline, "the driver never started attempt 2"
+            time.sleep(0.05)
+        (trainer,) = [
+            pid for pid in node_pids
+            if b"jaxnerf.train" in pathlib.Path(f"/proc/{pid}/cmdline").read_bytes()
+        ]  # fmt: skip
+        os.kill(trainer, signal.SIGCONT)
+        while _process_state(trainer)[0] != "Z":  # Its parent, stopped, cannot reap it.
+            assert time.monotonic() < deadline, "the stale trainer never reached a write"
+            time.sleep(0.05)
+        assert os.waitstatus_to_exitcode(_process_state(trainer)[1]) == STALE_EXIT_CODE
+    finally:
+        for pid in node_pids:
+            try:
+                os.kill(pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+    try:
+        output = _finish(proc, timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 0, output
+    _check_retried(victim, output, local_sweep, sweep_dir, "cut", "its node was lost")
+    # Nothing of the stale attempt reached the log after the retry's header: neither
+    # the trainer's last words nor the lines its stopped worker still held.
+    log = (victim / "train.log").read_text()
+    retry = log.split(_attempt_headers(victim)[1])[1]
+    assert "is stale" not in log and "Resumed from" in retry, log
+    steps = [int(m) for m in re.findall(r"^step (\d+)/", retry, flags=re.M)]
+    assert steps == sorted(set(steps)), retry  # Each step once, in order: one writer.
+
+
+def test_a_crashed_worker_is_retried_and_named(inputs, cluster, local_sweep):
+    """SIGKILL to the Ray worker of a run on the head (its node lives on): its trainer
+    dies with it (the launcher's parent-death signal), and the driver starts the run
+    again, saying the worker died, not the node."""
+    sweep_dir = inputs["root"] / "ray_worker"
+    proc = _ray_sweep(inputs, cluster, sweep_dir, seeds="0")
+    try:
+        victim = _training_on(proc, sweep_dir, "head")
+        (trainer,) = [
+            pid for pid in session_pids(cluster.nodes["head"].pid)
+            if b"jaxnerf.train" in pathlib.Path(f"/proc/{pid}/cmdline").read_bytes()
+            and f"--flagfile={victim}".encode() in pathlib.Path(f"/proc/{pid}/cmdline").read_bytes()
+        ]  # fmt: skip
+        worker = int(pathlib.Path(f"/proc/{trainer}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        os.kill(worker, signal.SIGKILL)
+        deadline = time.monotonic() + 30
+        while pathlib.Path(f"/proc/{trainer}").exists() and _process_state(trainer)[0] != "Z":
+            assert time.monotonic() < deadline, "the trainer outlived its worker"
+            time.sleep(0.05)
+        output = _finish(proc, timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 0, output
+    reason = "its Ray worker process died (its node lives)"
+    _check_retried(victim, output, local_sweep, sweep_dir, "head", reason)
 
 
 def test_a_private_cluster_listens_on_loopback_and_keeps_its_token_to_itself(

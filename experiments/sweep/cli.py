@@ -16,7 +16,7 @@ from experiments.sweep import network
 from experiments.sweep.locks import SweepLease
 from experiments.sweep.plan import Plan, prepare
 from experiments.sweep.ray_backend import RayBackend, RayOptions, parse_resources
-from experiments.sweep.ray_connect import import_ray
+from experiments.sweep.ray_connect import import_ray, require_private_network
 from experiments.sweep.report import write_results
 from experiments.sweep.runner import Sweeper
 from experiments.sweep.state import is_finished, write_json
@@ -172,6 +172,7 @@ def main(argv: list[str]) -> None:
         )
     if FLAGS.backend == "ray" and FLAGS.ray_address == "local" and not FLAGS.dry_run:
         _enter_private_network()
+        require_private_network()  # Refused before anything is planned or written.
     ray_options = _ray_options(FLAGS) if FLAGS.backend == "ray" else None
     plan = prepare(
         sweep_dir=FLAGS.sweep_dir,

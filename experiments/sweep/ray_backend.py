@@ -43,6 +43,8 @@ from jaxnerf.runs import attempt_fence
 
 # The board's answer to a stop request: past this, the running tasks are cancelled.
 BOARD_SECONDS = 5.0
+# How often the driver asks Ray which nodes live, for the running attempts.
+NODES_SECONDS = 2.0
 
 
 def parse_resources(spec: str) -> dict[str, float]:
@@ -70,6 +72,8 @@ def retry_reason(error: BaseException, exceptions: Any, node_alive: bool | None)
     exceptions: ray.exceptions. node_alive: whether the attempt's node is still in the
     cluster (None: unknown), which tells a lost node from a crashed worker.
     """
+    if isinstance(error, NodeDeclaredDead):
+        return "its node was lost"
     if isinstance(error, exceptions.OutOfMemoryError):
         return "Ray's memory monitor killed its worker (out of memory)"
     if isinstance(error, exceptions.NodeDiedError | exceptions.LocalRayletDiedError):
@@ -106,10 +110,16 @@ class _StopBoard:
         return self.count
 
 
+class NodeDeclaredDead(Exception):
+    """An attempt's node is dead to Ray while its task still looks alive: a node cut off
+    or stopped rather than gone, whose task Ray neither fails nor retries."""
+
+
 @dataclasses.dataclass
 class _Attempt:
-    """How one attempt of a run went: the task's answer, or the error Ray gave instead;
-    its seconds from its start on a node; the node id it started on ('' before)."""
+    """How one attempt of a run went: the task's answer, or the error Ray gave instead
+    (NodeDeclaredDead where the driver gave the attempt up); its seconds from its start
+    on a node; the node id it started on ('' before)."""
 
     answer: dict[str, Any] | None
     error: BaseException | None
@@ -133,6 +143,7 @@ class RayBackend:
         self._running: dict[str, Any] = {}  # Run name -> the ref of its running attempt.
         self._stopping = False
         self._private: ray_connect.PrivateCluster | None = None
+        self._alive: tuple[float, dict[str, bool]] = (-NODES_SECONDS, {})
         self.board = None
         self.task = None
 
@@ -322,11 +333,17 @@ class RayBackend:
             )
         return ChildResult(1, sum(seconds), attempt_seconds=seconds)
 
+    def _node_alive(self, node_id: str, fresh: bool = False) -> bool:
+        """Whether Ray counts the node alive (asked at most every NODES_SECONDS)."""
+        with self._lock:
+            asked, alive = self._alive
+            if fresh or time.monotonic() - asked >= NODES_SECONDS:
+                alive = {n["NodeID"]: bool(n.get("Alive")) for n in self.ray.nodes()}
+                self._alive = (time.monotonic(), alive)
+        return alive.get(node_id, False)
+
     def _retry_reason(self, outcome: _Attempt) -> str | None:
-        alive = None
-        if outcome.node_id:
-            nodes = {n["NodeID"]: n.get("Alive", False) for n in self.ray.nodes()}
-            alive = nodes.get(outcome.node_id, False)
+        alive = self._node_alive(outcome.node_id, fresh=True) if outcome.node_id else None
         return retry_reason(outcome.error, self.ray.exceptions, alive)
 
     @staticmethod
@@ -385,6 +402,15 @@ class RayBackend:
                     on_line(line)
             if done:
                 break
+            if node_id and not self._node_alive(node_id):
+                # Ray fails no task of a node that stopped answering: give the attempt
+                # up (the next one's number fences it) and cancel what can be.
+                try:
+                    self.ray.cancel(ref, force=True)
+                except Exception:
+                    pass
+                error = NodeDeclaredDead(f"node {node_id[:8]} is dead to Ray")
+                return _Attempt(None, error, time.monotonic() - began, node_id)
         seconds = 0.0 if began is None else time.monotonic() - began
         try:
             answer = self.ray.get(ref)
