@@ -14,6 +14,7 @@ each (--ray_cpus_per_run=1, --cpus_per_run=1).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import pathlib
@@ -22,11 +23,14 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 
 import pytest
 
 from experiments.ray_cluster import LocalCluster, NoPrivateNetwork, kill_session, session_pids
+from experiments.sweep import network
 from experiments.sweep.plan import prepare
 from experiments.sweep.report import TIMING_COLUMNS
 from jaxnerf.runs.attempt_fence import STALE_EXIT_CODE, read_attempt
@@ -404,27 +408,45 @@ def test_a_crashed_worker_is_retried_and_named(inputs, cluster, local_sweep):
     _check_retried(victim, output, local_sweep, sweep_dir, "head", reason)
 
 
-def test_a_private_cluster_listens_on_loopback_and_keeps_its_token_to_itself(
-    inputs, local_sweep, tmp_path
-):
-    """--ray_address=local: the sweep starts its own cluster in a loopback-only network
-    namespace, with a token of its own outside ~/.ray, probes it and stops it. (Its run,
-    one the baseline finished, is skipped: the other tests train on Ray.)"""
-    one = ["num_freqs_xyz=0"]
-    sweep_dir = inputs["root"] / "ray_private"
-    (finished,) = [p for p in local_sweep.glob("num_freqs_xyz=0,seed=0__*")]
-    shutil.copytree(finished, sweep_dir / finished.name)
-    home = tmp_path / "home"
-    home.mkdir()
-    env = dict(_env(inputs), HOME=str(home))
-    env.pop("RAY_AUTH_TOKEN_PATH", None)
-    command = [sys.executable, "-m", "experiments.sweep",
-               *_args(inputs, sweep_dir, "0", grid=one), "--backend=ray",
-               "--ray_address=local", "--ray_cpus_per_run=1"]  # fmt: skip
+@dataclasses.dataclass
+class _Watched:
+    """A command run to its end while its processes' sockets were read every 0.2 s."""
+
+    returncode: int
+    output: str
+    listeners: list[network.Listener]  # Every listening socket seen, once each.
+    namespaces: set[str]  # The network namespaces of the processes that listened.
+    uids: set[int]  # The real uids of its processes.
+    left: list[int]  # Its processes still alive 10 s after it exited.
+
+
+def _run_watching_sockets(command: list[str], env: dict[str, str]) -> _Watched:
     proc = subprocess.Popen(
         command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO_ROOT,
         env=env, start_new_session=True,
     )  # fmt: skip
+    seen: dict[tuple, network.Listener] = {}
+    namespaces: set[str] = set()
+    uids: set[int] = set()
+    stop = threading.Event()
+
+    def watch() -> None:
+        while not stop.wait(0.2):
+            pids = sorted(set(session_pids(proc.pid)) | set(network.descendants(proc.pid)))
+            for listener in network.listeners(pids):
+                seen[(listener.pid, listener.bound, listener.port)] = listener
+                try:
+                    namespaces.add(os.readlink(f"/proc/{listener.pid}/ns/net"))
+                except OSError:
+                    pass
+            for pid in pids:
+                try:
+                    uids.add(os.stat(f"/proc/{pid}").st_uid)
+                except OSError:
+                    pass
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
     try:
         output = _finish(proc)
         deadline = time.monotonic() + 10
@@ -432,9 +454,160 @@ def test_a_private_cluster_listens_on_loopback_and_keeps_its_token_to_itself(
             time.sleep(0.1)
         left = session_pids(proc.pid)
     finally:
+        stop.set()
+        watcher.join()
         kill_session(proc.pid)  # Whatever of the cluster the driver started is left.
-    assert proc.returncode == 0, output
-    assert "1 node(s) of a private cluster on this machine, listening on loopback only" in output
-    assert "skipped, finished" in output and not list((sweep_dir / ".probe").iterdir())
+    return _Watched(proc.returncode, output, list(seen.values()), namespaces, uids, left)
+
+
+def _check_private(watched: _Watched) -> None:
+    """The sweep's own cluster came up, in a network namespace of its own, answered on
+    loopback alone (read from its processes' sockets), and was stopped."""
+    assert watched.returncode == 0, watched.output
+    assert (
+        "1 node(s) of a private cluster on this machine, listening on loopback only"
+        in watched.output
+    ), watched.output
+    names = {listener.process for listener in watched.listeners}
+    assert {"gcs_server", "raylet"} <= names, watched.listeners
+    exposed = [str(listener) for listener in watched.listeners if listener.exposed()]
+    assert not exposed, exposed
+    assert watched.namespaces and os.readlink("/proc/self/ns/net") not in watched.namespaces
+    assert not watched.left, watched.left  # The driver stopped the cluster it started.
+
+
+def _stale_cluster_file(folder: pathlib.Path, address: str) -> pathlib.Path:
+    """$RAY_TMPDIR/ray/ray_current_cluster naming address, as `ray start` leaves it."""
+    (folder / "ray").mkdir(parents=True)
+    current = folder / "ray" / "ray_current_cluster"
+    current.write_text(address)
+    return current
+
+
+def test_a_private_cluster_neither_waits_for_nor_joins_a_stale_one(inputs, local_sweep, tmp_path):
+    """--ray_address=local with a stale ray_current_cluster file on the machine (left by
+    an earlier `ray start`): the sweep reads none of it, starts its own cluster in a
+    loopback-only network namespace, with a token of its own outside ~/.ray, probes it
+    and stops it, without waiting. (Its run, one the baseline finished, is skipped.)"""
+    one = ["num_freqs_xyz=0"]
+    sweep_dir = inputs["root"] / "ray_private"
+    (finished,) = [p for p in local_sweep.glob("num_freqs_xyz=0,seed=0__*")]
+    shutil.copytree(finished, sweep_dir / finished.name)
+    home = tmp_path / "home"
+    home.mkdir()
+    current = _stale_cluster_file(tmp_path / "tmp", "127.0.0.1:9")
+    env = dict(_env(inputs), HOME=str(home), RAY_TMPDIR=str(tmp_path / "tmp"))
+    env.pop("RAY_AUTH_TOKEN_PATH", None)
+    command = [sys.executable, "-m", "experiments.sweep",
+               *_args(inputs, sweep_dir, "0", grid=one), "--backend=ray",
+               "--ray_address=local", "--ray_cpus_per_run=1"]  # fmt: skip
+    began = time.monotonic()
+    watched = _run_watching_sockets(command, env)
+    _check_private(watched)
+    assert time.monotonic() - began < 60 and "Failed to connect" not in watched.output
+    assert "skipped, finished" in watched.output and not list((sweep_dir / ".probe").iterdir())
     assert not (home / ".ray").exists()
-    assert not left, left  # The driver stopped the cluster it started.
+    assert current.read_text() == "127.0.0.1:9" and os.listdir(current.parent) == [current.name]
+
+
+NOBODY = 65534
+
+
+def _as_nobody(stash: pathlib.Path) -> list[str]:
+    """A command prefix: the command as user nobody, in a mount namespace of its own in
+    which each folder on the way to this interpreter or this checkout that only its
+    owner may enter (pyenv's /root, say) is a tmpfs holding just those two."""
+    blocked: dict[pathlib.Path, list[pathlib.Path]] = {}
+    for path in (pathlib.Path(sys.base_prefix).resolve(), REPO_ROOT):
+        for folder in [*reversed(path.parents), path][1:]:
+            if not folder.stat().st_mode & 0o001:
+                blocked.setdefault(folder, []).append(path)
+                break
+    steps = []
+    for i, (folder, paths) in enumerate(blocked.items()):
+        for j, path in enumerate(paths):
+            (stash / f"{i}-{j}").mkdir(parents=True)
+            steps.append(f'mount --bind "{path}" "{stash}/{i}-{j}"')
+        steps.append(f'mount -t tmpfs -o mode=755 tmpfs "{folder}"')
+        steps += [f'mkdir -p "{p}" && mount --bind "{stash}/{i}-{j}" "{p}"' for j, p in enumerate(paths)]
+    steps.append(f'exec setpriv --reuid={NOBODY} --regid={NOBODY} --clear-groups -- "$0" "$@"')
+    return ["unshare", "--mount", "--propagation", "private", "--", "sh", "-c", " && ".join(steps)]
+
+
+@pytest.fixture
+def nobodys_folder():
+    """A folder user nobody may write into (pytest's own are root's alone)."""
+    folder = pathlib.Path(tempfile.mkdtemp(prefix="jaxnerf-nobody-", dir="/tmp"))
+    folder.chmod(0o755)
+    slots = pathlib.Path(tempfile.gettempdir()) / f"jaxnerf-{NOBODY}"
+    had_slots = slots.exists()
+    try:
+        yield folder
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+        if not had_slots:
+            shutil.rmtree(slots, ignore_errors=True)
+
+
+def test_a_private_cluster_of_a_user_who_is_not_root(inputs, cluster, local_sweep, nobodys_folder):
+    """--ray_address=local as user nobody, with a ray_current_cluster file naming a
+    live cluster of another user's (root's, the module's): the sweep makes its own
+    namespace as an unprivileged user (a user namespace around a network namespace),
+    trains its run there on one core of its own CPU slots, answers on loopback alone,
+    never joins the other cluster, and gives the local backend's result bit for bit."""
+    data_dir = scene.write_builtin_scene(
+        nobodys_folder / "scene", image_size=16, num_train=2, num_val=1, num_test=1
+    )
+    mine = {name: nobodys_folder / name for name in ("home", "sweep", "cache", "tmp")}
+    current = _stale_cluster_file(mine["tmp"], cluster.address)
+    for folder in mine.values():
+        folder.mkdir(exist_ok=True)
+        os.chown(folder, NOBODY, NOBODY)
+    base = nobodys_folder / "tiny.flags"
+    shutil.copy(inputs["base"], base)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", HOME=str(mine["home"]), RAY_TMPDIR=str(mine["tmp"]),
+               JAX_COMPILATION_CACHE_DIR=str(mine["cache"]),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")  # fmt: skip
+    for name in ("RAY_AUTH_TOKEN_PATH", "XDG_RUNTIME_DIR", "RAY_ADDRESS"):
+        env.pop(name, None)
+    command = [*_as_nobody(nobodys_folder / "stash"), sys.executable, "-m", "experiments.sweep",
+               f"--base={base}", "--grid=num_freqs_xyz=0", "--seeds=0", f"--data_dir={data_dir}",
+               f"--sweep_dir={mine['sweep']}", "--eval_max_images=1", "--backend=ray",
+               "--ray_address=local", "--ray_cpus_per_run=1"]  # fmt: skip
+    watched = _run_watching_sockets(command, env)
+    _check_private(watched)
+    assert watched.uids == {NOBODY}, watched.uids
+    holder_namespace = os.readlink(f"/proc/{cluster.holder.pid}/ns/net")
+    assert holder_namespace not in watched.namespaces  # Not the live cluster's network.
+    assert current.read_text() == cluster.address
+    (run_dir,) = mine["sweep"].glob("num_freqs_xyz=0,seed=0__*")
+    status = json.loads((run_dir / "sweep_run.json").read_text())
+    assert status["node"]["name"] not in ("head", "second", "cut"), status
+    assert status["machine"]["cpu_cores"] == 1
+    (rows,) = _metrics_only(mine["sweep"], ("results.csv",)).values()
+    (local_rows,) = _metrics_only(local_sweep, ("results.csv",)).values()
+    assert rows == [r for r in local_rows if r["seed"] == "0" and r["num_freqs_xyz"] == "0"]
+    assert not (mine["home"] / ".ray").exists()
+    slots = pathlib.Path(tempfile.gettempdir()) / f"jaxnerf-{NOBODY}" / "cpu-slots"
+    assert slots.stat().st_uid == NOBODY and slots.stat().st_mode & 0o777 == 0o700
+
+
+def test_a_private_cluster_that_no_namespace_can_hold_is_refused(inputs, tmp_path):
+    """Where no loopback-only namespace can be made (no CAP_SYS_ADMIN, user namespaces
+    at their limit), --ray_address=local starts nothing and stops with one error that
+    says why and what to do instead."""
+    assert not network.loopback_only(), "this test needs a network with more than loopback"
+    no_namespaces = ["unshare", "--user", "--map-root-user", "--", "sh", "-c",
+                     "echo 0 > /proc/sys/user/max_user_namespaces && exec setpriv "
+                     '--bounding-set=-all --inh-caps=-all -- "$0" "$@"']  # fmt: skip
+    sweep_dir = tmp_path / "refused"
+    command = [*no_namespaces, sys.executable, "-m", "experiments.sweep",
+               *_args(inputs, sweep_dir, "0"), "--backend=ray", "--ray_address=local"]  # fmt: skip
+    result = subprocess.run(
+        command, capture_output=True, text=True, cwd=REPO_ROOT, env=_env(inputs), timeout=120
+    )
+    assert result.returncode == 2, result.stdout + result.stderr
+    (error,) = result.stderr.strip().splitlines()
+    assert "none can be made here" in error and "max_user_namespaces is 0" in error, error
+    assert "--backend=local" in error and "--ray_address=HOST:PORT" in error, error
+    assert not sweep_dir.exists() and "Ray" not in result.stdout
