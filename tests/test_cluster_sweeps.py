@@ -29,8 +29,8 @@ import time
 
 import pytest
 
-from experiments.ray_cluster import LocalCluster, NoPrivateNetwork, kill_session, session_pids
-from experiments.sweep import network
+from experiments import private_network as network
+from experiments.local_cluster import LocalCluster, NoPrivateNetwork, kill_session, session_pids
 from experiments.sweep.plan import prepare
 from experiments.sweep.report import TIMING_COLUMNS
 from jaxnerf.runs.attempt_fence import STALE_EXIT_CODE, read_attempt
@@ -529,7 +529,9 @@ def _as_nobody(stash: pathlib.Path) -> list[str]:
             (stash / f"{i}-{j}").mkdir(parents=True)
             steps.append(f'mount --bind "{path}" "{stash}/{i}-{j}"')
         steps.append(f'mount -t tmpfs -o mode=755 tmpfs "{folder}"')
-        steps += [f'mkdir -p "{p}" && mount --bind "{stash}/{i}-{j}" "{p}"' for j, p in enumerate(paths)]
+        steps += [
+            f'mkdir -p "{p}" && mount --bind "{stash}/{i}-{j}" "{p}"' for j, p in enumerate(paths)
+        ]
     steps.append(f'exec setpriv --reuid={NOBODY} --regid={NOBODY} --clear-groups -- "$0" "$@"')
     return ["unshare", "--mount", "--propagation", "private", "--", "sh", "-c", " && ".join(steps)]
 

@@ -17,7 +17,8 @@ APPS = {
     "experiments.benchmark", "experiments.sweep", "experiments.paper_table",
     "experiments.findings", "experiments.capture_check",
     "experiments.viewer_overhead", "experiments.views_picture", "experiments.spiral_picture",
-    "experiments.ray_cluster", "experiments.device_memory", "experiments.backdrop_scene",
+    "experiments.ray_cluster", "experiments.ray_listening", "experiments.device_memory",
+    "experiments.backdrop_scene",
     "experiments.photo_backdrop_scene", "experiments.thinned_scene",
 }
 # What each part of the package may import besides itself, from the ground up (the apps,

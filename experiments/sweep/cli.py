@@ -12,7 +12,7 @@ import sys
 
 from absl import flags, logging
 
-from experiments.sweep import network
+from experiments import private_network as network
 from experiments.sweep.locks import SweepLease
 from experiments.sweep.plan import Plan, prepare
 from experiments.sweep.ray_backend import RayBackend, RayOptions, parse_resources

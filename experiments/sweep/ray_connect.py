@@ -6,7 +6,7 @@
 - --ray_address=local: a cluster of the sweep's own, started in a temporary folder of
   its own (never /tmp/ray, its ray_current_cluster file or ~/.ray) with a token of its
   own, inside the loopback-only network namespace the sweep moved into before it did
-  anything else (experiments/sweep/network.py). Before any run starts, the sockets of
+  anything else (experiments/private_network.py). Before any run starts, the sockets of
   the cluster's processes are read back: one that answers on an address other than
   loopback stops the sweep.
 - host:port: the address is tried first with a time limit, so that a wrong or
@@ -24,7 +24,7 @@ import socket
 import tempfile
 from typing import Any
 
-from experiments.sweep import network
+from experiments import private_network as network
 from jaxnerf.errors import ConfigError
 
 INSTALL_HINT = "--backend=ray needs Ray: pip install -e '.[ray]'"

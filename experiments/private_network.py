@@ -79,7 +79,10 @@ def enter_private_network() -> str:
         if limit.exists() and limit.read_text().strip() == "0":
             hint = " (user.max_user_namespaces is 0)"
         elif pathlib.Path("/proc/sys/kernel/unprivileged_userns_clone").exists():
-            if pathlib.Path("/proc/sys/kernel/unprivileged_userns_clone").read_text().strip() == "0":
+            if (
+                pathlib.Path("/proc/sys/kernel/unprivileged_userns_clone").read_text().strip()
+                == "0"
+            ):
                 hint = " (kernel.unprivileged_userns_clone is 0)"
         raise PrivateNetworkError(
             f"this process (uid {uid_before}) may not make a network namespace "
@@ -96,8 +99,14 @@ def private_exec(argv: list[str]) -> None:
     made by a fresh interpreter; where none can be made, executes it all the same with
     STATE_VARIABLE saying why, so that the program's own error reports it. Never
     returns."""
-    # This file as a script: the new interpreter imports nothing that starts a thread.
-    os.execv(sys.executable, [sys.executable, "-I", __file__, *argv])
+    # This file's folder first on the path of an interpreter that imports nothing else
+    # (-I -S): no thread starts before the namespace is made.
+    code = (
+        "import sys; sys.path.insert(0, sys.argv[1]); import private_network; "
+        "private_network._enter_and_exec(sys.argv[2:])"
+    )
+    here = str(pathlib.Path(__file__).resolve().parent)
+    os.execv(sys.executable, [sys.executable, "-I", "-S", "-c", code, here, *argv])
 
 
 def _enter_and_exec(argv: list[str]) -> None:
@@ -107,10 +116,6 @@ def _enter_and_exec(argv: list[str]) -> None:
     except (PrivateNetworkError, OSError) as e:
         os.environ[STATE_VARIABLE] = f"refused: {e}"
     os.execv(sys.executable, [sys.executable, *argv])
-
-
-if __name__ == "__main__":
-    _enter_and_exec(sys.argv[1:])
 
 
 def refusal() -> str | None:
@@ -139,7 +144,7 @@ def local_addresses(pid: int | str) -> set[str]:
     wildcard address answers on): IPv4 from the routing trie, IPv6 from if_inet6."""
     addresses = set()
     trie = pathlib.Path(f"/proc/{pid}/net/fib_trie").read_text().splitlines()
-    for previous, line in zip(trie, trie[1:]):
+    for previous, line in zip(trie, trie[1:], strict=False):
         if line.strip().startswith("/32 host LOCAL"):
             addresses.add(previous.strip().split()[-1])
     inet6 = pathlib.Path(f"/proc/{pid}/net/if_inet6")
@@ -209,7 +214,8 @@ def listeners(pids: list[int]) -> list[Listener]:
                         if addresses is None:
                             addresses = local_addresses(pid)
                         reachable = frozenset(
-                            a for a in addresses
+                            a
+                            for a in addresses
                             if table == "tcp6" or ipaddress.ip_address(a).version == 4
                         )
                     else:
