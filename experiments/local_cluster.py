@@ -29,7 +29,8 @@ RAY = str(pathlib.Path(sys.executable).parent / "ray")
 # interpreter), says how, and waits to be killed.
 _HOLDER = """
 import signal, sys
-from experiments import private_network as network
+sys.path.insert(0, sys.argv[1])
+import private_network as network
 try:
     how = network.enter_private_network()
 except (network.PrivateNetworkError, OSError) as e:
@@ -109,10 +110,13 @@ class LocalCluster:
             RAY_BACKEND_LOG_LEVEL="error",
             RAY_AUTH_MODE="token",
         )
-        self.env.pop("RAY_ADDRESS", None)
+        for other_clusters in ("RAY_ADDRESS", "RAY_AUTH_TOKEN"):
+            self.env.pop(other_clusters, None)
         self.nodes: dict[str, subprocess.Popen] = {}
         self.holder = subprocess.Popen(
-            [sys.executable, "-c", _HOLDER], cwd=REPO_ROOT, stdout=subprocess.PIPE,
+            # -I -S: nothing but the module is imported before the namespace is made.
+            [sys.executable, "-I", "-S", "-c", _HOLDER, str(REPO_ROOT / "experiments")],
+            cwd=REPO_ROOT, stdout=subprocess.PIPE,
             text=True, start_new_session=True,
         )  # fmt: skip
         answer = self.holder.stdout.readline().strip()

@@ -38,9 +38,11 @@ class PrivateNetworkError(Exception):
 
 
 def _libc() -> ctypes.CDLL:
-    name = ctypes.util.find_library("c")
-    if not name or not sys.platform.startswith("linux"):
+    if not sys.platform.startswith("linux"):
         raise PrivateNetworkError("network namespaces are Linux's, and this is not Linux")
+    name = ctypes.util.find_library("c")
+    if not name:
+        raise PrivateNetworkError("the C library, which makes namespaces, was not found")
     return ctypes.CDLL(name, use_errno=True)
 
 
@@ -53,7 +55,7 @@ def _bring_loopback_up() -> None:
 
 def _map_own_ids() -> None:
     """Inside a new user namespace: this user's uid and gid map to themselves, so files
-    keep their owner and the processes started inside have no privileges."""
+    keep their owner, and the programs it executes there keep no capabilities."""
     uid, gid = os.getuid(), os.getgid()
     pathlib.Path("/proc/self/setgroups").write_text("deny")
     pathlib.Path("/proc/self/uid_map").write_text(f"{uid} {uid} 1")
@@ -65,7 +67,6 @@ def enter_private_network() -> str:
     only loopback up; how ('a network namespace' or 'a user and network namespace').
     Raises PrivateNetworkError saying why where the kernel refuses both."""
     libc = _libc()
-    # /proc/self/uid_map first: the maps of the namespace about to be made read from here.
     uid_before = os.getuid()
     if libc.unshare(_CLONE_NEWNET) == 0:
         _bring_loopback_up()
@@ -74,16 +75,16 @@ def enter_private_network() -> str:
     if libc.unshare(_CLONE_NEWUSER | _CLONE_NEWNET) != 0:
         errno = ctypes.get_errno()
         why = os.strerror(errno)
-        limit = pathlib.Path("/proc/sys/user/max_user_namespaces")
         hint = ""
-        if limit.exists() and limit.read_text().strip() == "0":
-            hint = " (user.max_user_namespaces is 0)"
-        elif pathlib.Path("/proc/sys/kernel/unprivileged_userns_clone").exists():
-            if (
-                pathlib.Path("/proc/sys/kernel/unprivileged_userns_clone").read_text().strip()
-                == "0"
-            ):
-                hint = " (kernel.unprivileged_userns_clone is 0)"
+        for setting, off in (
+            ("user/max_user_namespaces", "0"),
+            ("kernel/unprivileged_userns_clone", "0"),
+            ("kernel/apparmor_restrict_unprivileged_userns", "1"),
+        ):
+            path = pathlib.Path("/proc/sys") / setting
+            if path.exists() and path.read_text().strip() == off:
+                hint = f" ({setting.replace('/', '.')} is {off})"
+                break
         raise PrivateNetworkError(
             f"this process (uid {uid_before}) may not make a network namespace "
             f"({root_error}: that needs CAP_SYS_ADMIN) nor a user namespace around one "
@@ -132,11 +133,14 @@ def interfaces(pid: int | str = "self") -> list[str]:
 
 
 def loopback_only(pid: int | str = "self") -> bool:
-    """Whether process pid's network namespace holds the loopback interface alone."""
+    """Whether every address of process pid's network namespace is a loopback one (a
+    fresh namespace may hold tunnel devices too, where their modules are loaded, but
+    they have no address)."""
     try:
-        return interfaces(pid) == ["lo"]
+        addresses = local_addresses(pid)
     except OSError:
         return False
+    return all(ipaddress.ip_address(a).is_loopback for a in addresses)
 
 
 def local_addresses(pid: int | str) -> set[str]:
@@ -221,7 +225,7 @@ def listeners(pids: list[int]) -> list[Listener]:
                     else:
                         reachable = frozenset([bound])
                     found.append(Listener(pid, process, bound, int(hex_port, 16), reachable))
-        except (FileNotFoundError, ProcessLookupError):
+        except OSError:  # Gone meanwhile, or not this user's to read.
             continue
     return found
 

@@ -51,9 +51,14 @@ def main(argv: list[str]) -> None:
             f"experiments.ray_cluster {e}, and starts no cluster that other machines could "
             "reach. Sweep with --backend=local (the same results on one machine) instead."
         ) from None
+    except (RuntimeError, OSError) as e:
+        raise ConfigError(f"experiments.ray_cluster: the cluster did not start: {e}") from None
     try:
         for i in range(1, FLAGS.nodes):
-            cluster.add_node(f"node{i + 1}")
+            try:
+                cluster.add_node(f"node{i + 1}")
+            except RuntimeError as e:
+                raise ConfigError(f"experiments.ray_cluster: {e}") from None
         print(
             f"{FLAGS.nodes} node(s) of {FLAGS.cpus_per_node} CPU(s) at {cluster.address}, "
             "in a loopback-only network namespace",

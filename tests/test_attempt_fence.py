@@ -43,12 +43,12 @@ outcome = {}
 for name, write in writers.items():
     run = root / name.replace("/", "_")
     run.mkdir()
-    attempt_fence.write_attempt(run, 1)
+    first = attempt_fence.new_attempt(run)
     pid = os.fork()
     if pid == 0:
-        attempt_fence.install(run, {attempt_fence.ATTEMPT_VARIABLE: "1"})
+        attempt_fence.install(run, {attempt_fence.ATTEMPT_VARIABLE: first})
         if taken_over:
-            attempt_fence.write_attempt(run, 2)
+            attempt_fence.new_attempt(run)
         write(run)
         os._exit(0)
     _, status = os.waitpid(pid, 0)
@@ -86,8 +86,9 @@ def test_a_trainer_started_as_a_stale_attempt_exits_before_writing(tmp_path):
     current one: exit 75, one line on stderr, nothing written."""
     run = tmp_path / "run"
     run.mkdir()
-    attempt_fence.write_attempt(run, 3)
-    env = dict(os.environ, JAX_PLATFORMS="cpu", **{attempt_fence.ATTEMPT_VARIABLE: "2"})
+    second = [attempt_fence.new_attempt(run) for _ in range(2)][-1]
+    attempt_fence.new_attempt(run)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", **{attempt_fence.ATTEMPT_VARIABLE: second})
     result = subprocess.run(
         [sys.executable, "-m", "jaxnerf.train", f"--train_dir={run}", "--max_steps=5"],
         capture_output=True, text=True, cwd=REPO_ROOT, env=env, timeout=240,
@@ -102,15 +103,15 @@ def test_a_log_is_not_written_by_a_stale_attempt(tmp_path):
     killed and the log gets nothing more."""
     log = tmp_path / "train.log"
     run = tmp_path
-    attempt_fence.write_attempt(run, 1)
+    first = attempt_fence.new_attempt(run)
     script = "import time; [(print('line', i, flush=True), time.sleep(0.05)) for i in range(50)]"
     seen = []
 
     def may_write() -> bool:
         seen.append(1)
         if len(seen) == 4:
-            attempt_fence.write_attempt(run, 2)
-        return attempt_fence.is_current(run, 1)
+            attempt_fence.new_attempt(run)
+        return attempt_fence.is_current(run, first)
 
     code, _ = run_logged([sys.executable, "-c", script], log, env=dict(os.environ),
                          may_write=may_write)  # fmt: skip
@@ -161,3 +162,16 @@ def _alive(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
+
+
+def test_attempt_ids_are_new_even_where_the_record_was_lost(tmp_path):
+    """A lost or unreadable record starts the numbers again, but never an old id: a
+    stale attempt 1 stays stale under a new attempt 1."""
+    old = attempt_fence.new_attempt(tmp_path)
+    (tmp_path / attempt_fence.ATTEMPT_FILE).unlink()
+    assert not attempt_fence.is_current(tmp_path, old)  # No record: nobody is current.
+    new = attempt_fence.new_attempt(tmp_path)
+    assert new.split(":")[0] == old.split(":")[0] == "1" and new != old
+    assert attempt_fence.is_current(tmp_path, new) and not attempt_fence.is_current(tmp_path, old)
+    assert attempt_fence.read_attempt(tmp_path) == 1
+    assert attempt_fence.new_attempt(tmp_path).startswith("2:")

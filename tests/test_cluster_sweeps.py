@@ -31,6 +31,7 @@ import pytest
 
 from experiments import private_network as network
 from experiments.local_cluster import LocalCluster, NoPrivateNetwork, kill_session, session_pids
+from experiments.sweep.locks import SLOT_ROOT
 from experiments.sweep.plan import prepare
 from experiments.sweep.report import TIMING_COLUMNS
 from jaxnerf.runs.attempt_fence import STALE_EXIT_CODE, read_attempt
@@ -541,7 +542,7 @@ def nobodys_folder():
     """A folder user nobody may write into (pytest's own are root's alone)."""
     folder = pathlib.Path(tempfile.mkdtemp(prefix="jaxnerf-nobody-", dir="/tmp"))
     folder.chmod(0o755)
-    slots = pathlib.Path(tempfile.gettempdir()) / f"jaxnerf-{NOBODY}"
+    slots = SLOT_ROOT / f"jaxnerf-{NOBODY}"
     had_slots = slots.exists()
     try:
         yield folder
@@ -590,7 +591,7 @@ def test_a_private_cluster_of_a_user_who_is_not_root(inputs, cluster, local_swee
     (local_rows,) = _metrics_only(local_sweep, ("results.csv",)).values()
     assert rows == [r for r in local_rows if r["seed"] == "0" and r["num_freqs_xyz"] == "0"]
     assert not (mine["home"] / ".ray").exists()
-    slots = pathlib.Path(tempfile.gettempdir()) / f"jaxnerf-{NOBODY}" / "cpu-slots"
+    slots = SLOT_ROOT / f"jaxnerf-{NOBODY}" / "cpu-slots"
     assert slots.stat().st_uid == NOBODY and slots.stat().st_mode & 0o777 == 0o700
 
 

@@ -3,13 +3,17 @@ that cannot reach its board, and a local cluster whose head does not start."""
 
 import os
 import pathlib
+import socket
 import threading
 import types
 
 import pytest
 
 from experiments import local_cluster
-from experiments.sweep.ray_backend import NodeDeclaredDead, RayBackend, retry_reason
+from experiments.sweep import ray_connect
+from experiments.sweep.ray_attempts import NodeDeclaredDead, retry_reason
+from experiments.sweep.ray_backend import RayBackend
+from jaxnerf.errors import ConfigError
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
 
@@ -93,3 +97,21 @@ def test_a_local_cluster_whose_head_does_not_start_leaves_nothing_behind(monkeyp
     (cluster,) = made
     assert cluster.holder.poll() is not None and not cluster.nodes
     assert not pathlib.Path(cluster.temp).exists()
+
+
+def test_a_named_cluster_that_does_not_answer_is_one_error():
+    """--ray_address=host:port is tried before Ray is asked: nothing listening there is
+    one line naming the flag and what to do, at once rather than after Ray's retries."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        closed = probe.getsockname()[1]  # Bound, never listening: connections refused.
+        with pytest.raises(ConfigError) as caught:
+            ray_connect.check_reachable(f"127.0.0.1:{closed}", seconds=5)
+    message = str(caught.value)
+    assert f"--ray_address=127.0.0.1:{closed}: nothing answers there" in message
+    assert "ray start --head" in message and "\n" not in message
+    with socket.socket() as head:
+        head.bind(("127.0.0.1", 0))
+        head.listen()
+        ray_connect.check_reachable(f"127.0.0.1:{head.getsockname()[1]}")  # No error.
+    ray_connect.check_reachable("auto")  # Ray's own forms are Ray's to resolve.

@@ -5,7 +5,6 @@ import os
 import socket
 import subprocess
 import sys
-import tempfile
 
 import pytest
 
@@ -59,25 +58,21 @@ def test_cpu_slots_hand_out_free_cores_first(tmp_path):
     assert CpuSlots(1000, tmp_path).cores == sorted(os.sched_getaffinity(0))
 
 
-def test_cpu_slots_are_each_users_own(tmp_path, monkeypatch):
-    """The slot files live in a folder of this user's own, made 0700 ($XDG_RUNTIME_DIR,
-    else <tmp>/jaxnerf-<uid>): another user's files can neither lock a run out nor be
-    used; a folder another user owns, or others may write into, is refused by name."""
-    monkeypatch.delenv("XDG_RUNTIME_DIR", raising=False)
-    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
-    folder = cpu_slot_folder()
+def test_cpu_slots_are_each_users_own(tmp_path):
+    """The slot files live in a folder of this user's own, made 0700
+    (<root>/jaxnerf-<uid>/cpu-slots): another user's files can neither lock a run out
+    nor be used; a folder another user owns, or others may write into, is refused by
+    name."""
+    folder = cpu_slot_folder(tmp_path)
     assert folder == tmp_path / f"jaxnerf-{os.getuid()}" / "cpu-slots"
     for made in (folder, folder.parent):
         assert made.stat().st_mode & 0o777 == 0o700 and made.stat().st_uid == os.getuid()
-    runtime = tmp_path / "runtime"
-    runtime.mkdir()
-    monkeypatch.setenv("XDG_RUNTIME_DIR", str(runtime))
-    assert cpu_slot_folder() == runtime / "jaxnerf-cpu-slots"
-    (runtime / "jaxnerf-cpu-slots").chmod(0o777)
-    with pytest.raises(ConfigError, match=f"{runtime / 'jaxnerf-cpu-slots'} is not this user's"):
-        cpu_slot_folder()
+    assert cpu_slot_folder(tmp_path) == folder  # Found again as it is.
+    folder.chmod(0o777)
+    with pytest.raises(ConfigError, match=f"{folder} is not this user's"):
+        cpu_slot_folder(tmp_path)
     if os.getuid() == 0:  # Only root can give a folder away.
-        (runtime / "jaxnerf-cpu-slots").chmod(0o700)
-        os.chown(runtime / "jaxnerf-cpu-slots", 65534, 65534)
+        folder.chmod(0o700)
+        os.chown(folder.parent, 65534, 65534)
         with pytest.raises(ConfigError, match="owner uid 65534"):
-            cpu_slot_folder()
+            cpu_slot_folder(tmp_path)

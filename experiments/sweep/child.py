@@ -25,11 +25,12 @@ FORWARDED_PREFIXES = ("JAX_", "XLA_", "JAXNERF_")
 # A child's lines the sweep repeats as progress.
 PROGRESS_PREFIXES = ("step ", "[eval")
 
-# What a child starts as: pins itself to its cores, arms its parent-death signal, then
-# executes the command. Both callers of Popen run threads (a Ray worker, the driver's
-# thread pool), where a preexec_fn is unsafe; this runs in the child's own interpreter.
-# PR_SET_PDEATHSIG fires when the thread that started the child ends: in both callers
-# that thread waits for the child, so it fires when their process dies.
+# What a child starts as: pins itself to its cores, arms its parent-death signal where
+# asked (a Ray task's children), then executes the command. Both callers of Popen run
+# threads (a Ray worker, the driver's thread pool), where a preexec_fn is unsafe; this
+# runs in the child's own interpreter. PR_SET_PDEATHSIG fires when the thread that
+# started the child ends: the Ray task's thread waits for its child, so it fires when
+# the worker dies.
 _LAUNCHER = """
 import ctypes, ctypes.util, os, signal, sys
 cores, parent, command = sys.argv[1], int(sys.argv[2]), sys.argv[3:]

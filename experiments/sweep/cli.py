@@ -130,8 +130,8 @@ def _run(
     if ray_options is None:
         return Sweeper(plan, parallel, cpus_per_run=cpus_per_run).run_all()
     backend = RayBackend(plan, ray_options)
-    print(backend.connect(), flush=True)
     try:
+        print(backend.connect(), flush=True)
         backend.check_storage()
         return Sweeper(plan, backend=backend).run_all()
     finally:

@@ -15,8 +15,9 @@ The rule (docs/sweeps.md, "On a cluster"):
   everyone. There it is a second line behind the lease, not the guarantee.
 - CPU slots: a run given N CPUs of a node takes N free cores by flock on node-local
   files and is pinned to them, so that runs sharing a node do not share cores while
-  others idle. The files are each user's own ($XDG_RUNTIME_DIR/jaxnerf-cpu-slots, else
-  /tmp/jaxnerf-<uid>/cpu-slots, made 0700): another user's cannot lock a run out.
+  others idle. The files are each user's own (/tmp/jaxnerf-<uid>/cpu-slots, made 0700,
+  the same for every process of the user whatever its environment): another user's
+  cannot lock a run out (nor do two users' runs keep off each other's cores).
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ import json
 import os
 import pathlib
 import socket
-import tempfile
 import time
 
 from jaxnerf.errors import ConfigError
@@ -36,6 +36,8 @@ except ImportError:  # Windows has no flock: keeping one sweep per folder is the
     fcntl = None
 
 LEASE_FILE = "sweep.lock"
+# Not $TMPDIR: every process of a user on a node must find the same slots.
+SLOT_ROOT = pathlib.Path("/tmp")
 
 
 class RunLock:
@@ -139,15 +141,12 @@ class SweepLease:
             self.held = False
 
 
-def cpu_slot_folder() -> pathlib.Path:
-    """This user's folder of CPU-slot files, made 0700 where missing; one error where it
-    exists but another user owns it or others may write into it."""
-    runtime = os.environ.get("XDG_RUNTIME_DIR", "")
-    if runtime and os.path.isdir(runtime) and os.access(runtime, os.W_OK):
-        folders = [pathlib.Path(runtime) / "jaxnerf-cpu-slots"]
-    else:
-        own = pathlib.Path(tempfile.gettempdir()) / f"jaxnerf-{os.getuid()}"
-        folders = [own, own / "cpu-slots"]
+def cpu_slot_folder(root: pathlib.Path = SLOT_ROOT) -> pathlib.Path:
+    """This user's folder of CPU-slot files, <root>/jaxnerf-<uid>/cpu-slots, made 0700
+    where missing; one error where it exists but another user owns it or others may
+    write into it."""
+    own = root / f"jaxnerf-{os.getuid()}"
+    folders = [own, own / "cpu-slots"]
     for folder in folders:
         try:
             folder.mkdir(mode=0o700, exist_ok=True)
@@ -157,8 +156,7 @@ def cpu_slot_folder() -> pathlib.Path:
         if info.st_uid != os.getuid() or info.st_mode & 0o022 or not folder.is_dir():
             raise ConfigError(
                 f"The CPU-slot folder {folder} is not this user's own (owner uid "
-                f"{info.st_uid}, mode {info.st_mode & 0o777:o}): remove it, or set "
-                "XDG_RUNTIME_DIR to a folder of your own."
+                f"{info.st_uid}, mode {info.st_mode & 0o777:o}): remove it and run again."
             )
     return folders[-1]
 

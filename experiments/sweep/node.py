@@ -86,13 +86,18 @@ def _machine_record(env: dict[str, str], cwd: str, cores: list[int]) -> dict[str
 
 def run_child(spec: dict[str, Any], board: Any) -> dict[str, Any]:
     """Runs one child of a run (spec: command, log, run_dir, sweep_dir, cwd, cpus, env,
-    node_names, attempt) on this node; {'returncode', 'seconds', 'started', 'node',
-    'machine'}. board is the driver's StopBoard: each stop request it counts becomes a
-    SIGTERM to the child (the first makes a trainer checkpoint and exit). The driver
+    node_names, attempt) on this node; {'returncode', 'seconds', 'started',
+    'board_unreachable', 'node', 'machine'}. board is the driver's StopBoard: each stop
+    request it counts becomes a SIGTERM to the child (the first makes a trainer
+    checkpoint and exit). The driver
     holds the run's lock; this attempt writes into the run folder only while it is the
     run's current one (jaxnerf/runs/attempt_fence.py), and so does its child."""
     node = describe_node(_node_id(), spec["node_names"])
-    result: dict[str, Any] = {"started": False, "node": node, "machine": None}
+    # First of all: the driver watches this node for this attempt from now on.
+    board.claim.remote(spec["attempt"], node["id"])
+    result: dict[str, Any] = {
+        "started": False, "board_unreachable": False, "node": node, "machine": None,
+    }  # fmt: skip
     slots = CpuSlots(spec["cpus"])
     try:
         return _run_pinned(spec, board, node, result, slots)
@@ -109,10 +114,10 @@ def _run_pinned(
 
     cwd = spec["cwd"]
     run_dir = pathlib.Path(cwd) / spec["run_dir"]
-    attempt = int(spec["attempt"])
+    attempt = spec["attempt"]  # Its id: number:token.
     env = child_env(pathlib.Path(cwd) / spec["sweep_dir"], os.environ)
     env.update(spec["env"])
-    env[attempt_fence.ATTEMPT_VARIABLE] = str(attempt)
+    env[attempt_fence.ATTEMPT_VARIABLE] = attempt
     # Ray sets OMP_NUM_THREADS to the task's CPUs; XLA sizes its pools by the
     # affinity the launcher sets, which is what makes the thread count N.
     command = [sys.executable, *spec["command"][1:]]
@@ -124,7 +129,8 @@ def _run_pinned(
         try:
             stopping = ray.get(board.requests.remote(), timeout=30) > 0
         except Exception:
-            stopping = True
+            result["board_unreachable"] = True
+            return None
         return None if stopping else popen()
 
     def watch(proc: subprocess.Popen) -> None:

@@ -37,6 +37,7 @@ from experiments.sweep import ray_connect
 from experiments.sweep.child import PROGRESS_PREFIXES, child_env, forwarded_env, header_where
 from experiments.sweep.locks import RunLock
 from experiments.sweep.plan import Plan, Run
+from experiments.sweep.ray_attempts import Attempt, NodeDeclaredDead, retry_reason
 from experiments.sweep.runner import ChildResult
 from jaxnerf.errors import ConfigError
 from jaxnerf.runs import attempt_fence
@@ -65,26 +66,6 @@ def parse_resources(spec: str) -> dict[str, float]:
     return resources
 
 
-def retry_reason(error: BaseException, exceptions: Any, node_alive: bool | None) -> str | None:
-    """Why an attempt ended without an answer, where Ray's error says that its process
-    or node was lost (another attempt may succeed); None for any other error.
-
-    exceptions: ray.exceptions. node_alive: whether the attempt's node is still in the
-    cluster (None: unknown), which tells a lost node from a crashed worker.
-    """
-    if isinstance(error, NodeDeclaredDead):
-        return "its node was lost"
-    if isinstance(error, exceptions.OutOfMemoryError):
-        return "Ray's memory monitor killed its worker (out of memory)"
-    if isinstance(error, exceptions.NodeDiedError | exceptions.LocalRayletDiedError):
-        return "its node was lost"
-    if isinstance(error, exceptions.WorkerCrashedError):
-        if node_alive is False:
-            return "its node was lost"
-        return "its Ray worker process died (its node lives)"
-    return None
-
-
 @dataclasses.dataclass
 class RayOptions:
     """The Ray flags of a sweep."""
@@ -97,10 +78,19 @@ class RayOptions:
 
 
 class _StopBoard:
-    """Counts the driver's stop requests; the running tasks poll it."""
+    """Counts the driver's stop requests, which the running tasks poll; and holds the
+    node each attempt's task started on, which it says first (before its log shows it),
+    so that the driver can tell when an attempt's node is lost."""
 
     def __init__(self) -> None:
         self.count = 0
+        self.claims: dict[str, str] = {}
+
+    def claim(self, attempt: str, node_id: str) -> None:
+        self.claims[attempt] = node_id
+
+    def claimed(self, attempt: str) -> str:
+        return self.claims.pop(attempt, "")
 
     def request(self) -> int:
         self.count += 1
@@ -108,23 +98,6 @@ class _StopBoard:
 
     def requests(self) -> int:
         return self.count
-
-
-class NodeDeclaredDead(Exception):
-    """An attempt's node is dead to Ray while its task still looks alive: a node cut off
-    or stopped rather than gone, whose task Ray neither fails nor retries."""
-
-
-@dataclasses.dataclass
-class _Attempt:
-    """How one attempt of a run went: the task's answer, or the error Ray gave instead
-    (NodeDeclaredDead where the driver gave the attempt up); its seconds from its start
-    on a node; the node id it started on ('' before)."""
-
-    answer: dict[str, Any] | None
-    error: BaseException | None
-    seconds: float
-    node_id: str
 
 
 class RayBackend:
@@ -144,6 +117,7 @@ class RayBackend:
         self._stopping = False
         self._private: ray_connect.PrivateCluster | None = None
         self._alive: tuple[float, dict[str, bool]] = (-NODES_SECONDS, {})
+        self._nodes_lock = threading.Lock()  # Its own: a stop request takes self._lock.
         self.board = None
         self.task = None
 
@@ -151,9 +125,22 @@ class RayBackend:
 
     def connect(self) -> str:
         """Joins (or, for 'local', starts) the cluster; a line saying which."""
+        address = self.options.address
+        self._private = ray_connect.connect(self.ray, address)
+        try:
+            return self._prepare()
+        except ConfigError:
+            raise
+        except Exception as e:  # Ray's own errors name the problem; keep them one line.
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ConfigError(
+                f"--ray_address={address}: the cluster answered but cannot run the sweep: {first}"
+            ) from None
+
+    def _prepare(self) -> str:
+        """connect()'s work once Ray is joined: the nodes, the stop board, the task."""
         ray = self.ray
         address = self.options.address
-        self._private = ray_connect.connect(ray, address)
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         # Shipped by value, so that nodes need jaxnerf installed but not this checkout.
@@ -228,6 +215,8 @@ class RayBackend:
                 "The sweep folder must be on storage every node sees at the same path "
                 f"(a shared filesystem): {'; '.join(problems)}. Nothing was trained."
             )
+        if self._private is not None:
+            self._private.check_sockets()  # Its workers are up by now.
 
     def _probe_problems(self, node_id: str, ref: Any, token: str) -> list[str]:
         """What one node's probe found wrong (nothing: [])."""
@@ -304,71 +293,86 @@ class RayBackend:
         on_line: Callable[[str], None],
     ) -> ChildResult:
         seconds: list[float] = []
-        attempt = attempt_fence.read_attempt(run.run_dir)
-        reason = ""
+        reason, failure, answer = "", "", None
         try:
             for number in range(1, self.options.max_retries + 2):
-                attempt += 1
-                attempt_fence.write_attempt(
-                    run.run_dir, attempt, driver=f"{socket.gethostname()}:{os.getpid()}"
-                )
+                try:
+                    attempt = attempt_fence.new_attempt(
+                        run.run_dir, driver=f"{socket.gethostname()}:{os.getpid()}"
+                    )
+                except OSError as e:
+                    failure = f"cannot record its attempt in {run.run_dir} ({e.strerror or e})"
+                    break
                 outcome = self._attempt(run, command, log_path, attempt, number, reason, on_line)
                 seconds.append(outcome.seconds)
-                if outcome.answer is not None:
-                    return self._result(outcome.answer, seconds)
-                reason = self._retry_reason(outcome)
-                if reason is None or number > self.options.max_retries or self._stopping:
+                action, text = self._verdict(outcome)
+                if action == "keep":
+                    answer = outcome.answer
                     break
+                failure = text
+                if action == "fail" or number > self.options.max_retries or self._stopping:
+                    break
+                reason = text
         finally:
             with self._lock:
                 self._running.pop(run.name, None)
-        error = outcome.error
-        text = str(error).strip()
+        ran = any(s > 0 for s in seconds)
+        if answer is not None:
+            started = answer["started"] or ran
+            if not started:
+                return ChildResult(130, 0.0, started=False)
+            return ChildResult(answer["returncode"], sum(seconds), node=answer["node"],
+                               machine=answer["machine"], attempt_seconds=seconds)  # fmt: skip
+        if self._stopping:
+            return ChildResult(130, sum(seconds), started=ran, attempt_seconds=seconds)
         # Retries spent, or a fault no retry mends: written where the sweep reports a
         # failure's last line.
         with open(log_path, "a") as log:
-            log.write(
-                f"# Ray gave up on the task after {len(seconds)} attempt(s): "
-                f"{type(error).__name__}: {text.splitlines()[-1] if text else ''}\n"
-            )
+            log.write(f"# Ray gave up on the run after {len(seconds)} attempt(s): {failure}\n")
         return ChildResult(1, sum(seconds), attempt_seconds=seconds)
 
+    def _verdict(self, outcome: Attempt) -> tuple[str, str]:
+        """What to do after an attempt: ('keep', '') its answer; ('retry', why) it, its
+        process or node lost; ('fail', why) without another attempt."""
+        answer = outcome.answer
+        if answer is not None:
+            if not answer["started"] and answer.get("board_unreachable") and not self._stopping:
+                return "retry", "its node could not reach the driver's stop board"
+            if answer["started"] and answer["returncode"] == attempt_fence.STALE_EXIT_CODE:
+                # The driver's current attempt fenced itself: its record was unreadable.
+                return "retry", "it could not read its attempt record"
+            return "keep", ""
+        alive = self._node_alive(outcome.node_id, fresh=True) if outcome.node_id else None
+        why = retry_reason(outcome.error, self.ray.exceptions, alive)
+        if why is not None:
+            return "retry", why
+        text = str(outcome.error).strip()
+        return "fail", f"{type(outcome.error).__name__}: {text.splitlines()[-1] if text else ''}"
+
     def _node_alive(self, node_id: str, fresh: bool = False) -> bool:
-        """Whether Ray counts the node alive (asked at most every NODES_SECONDS)."""
-        with self._lock:
+        """Whether Ray counts the node alive (asked at most every NODES_SECONDS); True
+        where Ray cannot be asked, so that no attempt is given up on a guess."""
+        with self._nodes_lock:
             asked, alive = self._alive
             if fresh or time.monotonic() - asked >= NODES_SECONDS:
-                alive = {n["NodeID"]: bool(n.get("Alive")) for n in self.ray.nodes()}
+                try:
+                    alive = {n["NodeID"]: bool(n.get("Alive")) for n in self.ray.nodes()}
+                except Exception:
+                    return True
                 self._alive = (time.monotonic(), alive)
         return alive.get(node_id, False)
-
-    def _retry_reason(self, outcome: _Attempt) -> str | None:
-        alive = self._node_alive(outcome.node_id, fresh=True) if outcome.node_id else None
-        return retry_reason(outcome.error, self.ray.exceptions, alive)
-
-    @staticmethod
-    def _result(answer: dict[str, Any], seconds: list[float]) -> ChildResult:
-        if not answer["started"]:
-            return ChildResult(130, 0.0, started=False)
-        return ChildResult(
-            answer["returncode"],
-            sum(seconds),
-            node=answer["node"],
-            machine=answer["machine"],
-            attempt_seconds=seconds,
-        )
 
     def _attempt(
         self,
         run: Run,
         command: list[str],
         log_path: pathlib.Path,
-        attempt: int,
+        attempt: str,
         number: int,
         reason: str,
         on_line: Callable[[str], None],
-    ) -> _Attempt:
-        """Runs attempt number `number` of the run's child (the run's attempt `attempt`)
+    ) -> Attempt:
+        """Runs attempt number `number` of the run's child (attempt_fence's id `attempt`)
         as a task and follows its log until it ends."""
         spec = {
             "command": command,
@@ -385,9 +389,15 @@ class RayBackend:
         ref = self.task.remote(spec, self.board)
         with self._lock:
             self._running[run.name] = ref
-        began, node_id = None, ""
+        began, node_id, asked = None, "", time.monotonic()
         while True:
             done, _ = self.ray.wait([ref], timeout=0.5)
+            if not node_id and time.monotonic() - asked >= NODES_SECONDS:
+                asked = time.monotonic()
+                try:
+                    node_id = self.ray.get(self.board.claimed.remote(attempt), timeout=5)
+                except Exception:
+                    pass
             for line in tail.new_lines():
                 where = header_where(line)
                 if where is not None and began is None:
@@ -410,19 +420,28 @@ class RayBackend:
                 except Exception:
                     pass
                 error = NodeDeclaredDead(f"node {node_id[:8]} is dead to Ray")
-                return _Attempt(None, error, time.monotonic() - began, node_id)
+                seconds = 0.0 if began is None else time.monotonic() - began
+                return Attempt(None, error, seconds, node_id)
         seconds = 0.0 if began is None else time.monotonic() - began
         try:
             answer = self.ray.get(ref)
         except Exception as e:
-            return _Attempt(None, e, seconds, node_id)
-        return _Attempt(answer, None, answer.get("seconds", seconds), node_id)
+            return Attempt(None, e, seconds, node_id)
+        return Attempt(answer, None, answer.get("seconds", seconds), node_id)
 
     def _node_id(self, where: str) -> str:
-        """The node id a log header's place names ('node NAME (3f2a91c0 on host), ...')."""
-        for node_id in self.node_names:
-            if f"({node_id[:8]} on " in where:
-                return node_id
+        """The node id a log header's place names ('node NAME (3f2a91c0 on host), ...');
+        the cluster is asked again for a node that joined after the sweep started."""
+        for fresh in (False, True):
+            if fresh:
+                try:
+                    nodes = self.ray.nodes()
+                except Exception:
+                    return ""
+                self.node_names.update({n["NodeID"]: n.get("NodeName", "") for n in nodes})
+            for node_id in list(self.node_names):
+                if f"({node_id[:8]} on " in where:
+                    return node_id
         return ""
 
 

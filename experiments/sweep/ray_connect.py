@@ -73,10 +73,17 @@ def require_private_network() -> None:
             "cluster you run with --ray_address=HOST:PORT (docs/sweeps.md, 'On a cluster')."
         )
     if not network.loopback_only():
+        where = ", ".join(sorted(network.local_addresses("self")))
+        if os.environ.get(network.STATE_VARIABLE) == "entered":
+            raise ConfigError(
+                "--ray_address=local: the network namespace made for the sweep holds "
+                f"addresses beyond loopback ({where}), so no cluster was started. Use "
+                "--backend=local, or name a cluster with --ray_address=HOST:PORT."
+            )
         raise ConfigError(
             "--ray_address=local: this process is not in a loopback-only network "
-            f"namespace (its interfaces: {', '.join(network.interfaces())}); run the "
-            "sweep as `python -m experiments.sweep`, which moves into one itself."
+            f"namespace (its addresses: {where}); run the sweep as `python -m "
+            "experiments.sweep`, which moves into one itself."
         )
 
 
@@ -87,14 +94,14 @@ class PrivateCluster:
         # Short: Ray's unix sockets live under it, and their paths are limited to 107.
         self.folder = pathlib.Path(tempfile.mkdtemp(prefix="jr", dir="/tmp"))
         self._environ: dict[str, str | None] = {}
-        if not ("RAY_AUTH_TOKEN" in os.environ or "RAY_AUTH_TOKEN_PATH" in os.environ):
-            token = self.folder / "auth_token"
-            fd = os.open(token, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-            with os.fdopen(fd, "w") as f:
-                f.write(secrets.token_hex(32))
-            self._set("RAY_AUTH_TOKEN_PATH", str(token))
-        # Nothing may send ray.init elsewhere: an address in the environment is another
-        # cluster's.
+        # A fresh token, whatever the environment names: a token there is another
+        # cluster's, and so is an address.
+        token = self.folder / "auth_token"
+        fd = os.open(token, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(secrets.token_hex(32))
+        self._set("RAY_AUTH_TOKEN_PATH", str(token))
+        self._set("RAY_AUTH_TOKEN", None)
         self._set("RAY_ADDRESS", None)
 
     def _set(self, name: str, value: str | None) -> None:
@@ -114,13 +121,23 @@ class PrivateCluster:
             include_dashboard=False,
             **_QUIET,
         )
+        try:
+            self.check_sockets()
+        except BaseException:
+            ray.shutdown()
+            raise
+
+    @staticmethod
+    def check_sockets() -> None:
+        """One error where a process of the cluster answers beyond loopback. Asked once
+        it started and again once the probe tasks ran, right before the first run (its
+        agents and workers open their ports a moment after the rest)."""
         exposed = [
             str(listener)
             for listener in network.listeners(network.descendants(os.getpid()))
             if listener.exposed()
         ]
         if exposed:
-            ray.shutdown()
             raise ConfigError(
                 "--ray_address=local: the private cluster answers beyond loopback, so no "
                 f"run was started: {'; '.join(exposed)}."
@@ -138,8 +155,8 @@ class PrivateCluster:
 def check_reachable(address: str, seconds: float = CONNECT_SECONDS) -> None:
     """One error where nothing answers at address (host:port) within seconds."""
     host, sep, port = address.rpartition(":")
-    if not sep or not port.isdigit():
-        return  # 'auto' and Ray's own address forms: Ray resolves them.
+    if "://" in address or not sep or not port.isdigit():
+        return  # 'auto' and Ray's own address forms (ray://...): Ray resolves them.
     try:
         with socket.create_connection((host.strip("[]"), int(port)), timeout=seconds):
             pass

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime
+import os
 import pathlib
 import signal
 import subprocess
@@ -37,6 +38,7 @@ from experiments.sweep.state import (
     write_run_flags,
 )
 from jaxnerf import devices
+from jaxnerf.runs import attempt_fence
 
 
 @dataclasses.dataclass
@@ -118,6 +120,10 @@ class LocalBackend:
                 return proc
 
         proc_box: list[subprocess.Popen] = []
+        if (run.run_dir / attempt_fence.ATTEMPT_FILE).exists():
+            # An earlier sweep ran this run on a cluster: its attempts, one of which a
+            # cut-off node may still hold, are stale from now on.
+            attempt_fence.new_attempt(run.run_dir, driver=f"local {os.getpid()}")
         slots = CpuSlots(self.cpus_per_run) if self.cpus_per_run else None
         try:
             returncode, seconds = run_logged(

@@ -166,6 +166,8 @@ class Checkpointer:
         return ocp.CheckpointManager(self.directory, options=options)
 
     def _remove_unfinished(self) -> None:
+        # Another attempt's write may be under way: a stale one removes nothing.
+        attempt_fence.check("the removal of unfinished checkpoint writes")
         if self.directory.is_dir():
             for path in sorted(self.directory.glob(f"*{_TMP_SUFFIX}*")):
                 self._log(f"Removing {path}: a checkpoint write that never finished.")
@@ -296,6 +298,7 @@ class Checkpointer:
         if not self.writer:
             self._log(f"Checkpoint {path} is damaged ({reason}); using step {used}.")
             return
+        attempt_fence.check(f"the move of damaged checkpoint {path}")
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         aside = self.train_dir / CORRUPT_DIR / f"{step}-{stamp}"
         aside.parent.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,7 @@ import jax
 from jaxnerf import devices
 from jaxnerf.config import Config
 from jaxnerf.nerf.rays import Rays
-from jaxnerf.runs import guards, tensorboard_log, validation_view
+from jaxnerf.runs import attempt_fence, guards, tensorboard_log, validation_view
 from jaxnerf.runs.progress_log import MetricsLog, Progress
 from jaxnerf.runs.stop_request import StopRequest
 from jaxnerf.training import ray_store, train_step
@@ -149,6 +149,7 @@ class TrainingRun:
             self.board.move_to(aside / tensorboard_log.FOLDER)
             renders = self.train_dir / validation_view.FOLDER
             if devices.is_main_process() and renders.is_dir():
+                attempt_fence.check(f"the move of {renders}")
                 os.replace(renders, aside / validation_view.FOLDER)
         self.board.start(after_step=0)
         self.blank.restart()
