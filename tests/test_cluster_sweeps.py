@@ -188,6 +188,16 @@ def _runs(inputs, sweep_dir: pathlib.Path, seeds: str = SEEDS):
     ).runs  # fmt: skip
 
 
+def test_the_test_clusters_nodes_answer_on_loopback_alone(cluster):
+    """Every listening socket of the head's and the second node's processes, read from
+    /proc, answers on loopback alone (their namespace holds nothing else)."""
+    pids = [pid for proc in cluster.nodes.values() for pid in session_pids(proc.pid)]
+    listeners = network.listeners(pids)
+    assert {"gcs_server", "raylet"} <= {listener.process for listener in listeners}
+    assert not [str(listener) for listener in listeners if listener.exposed()]
+    assert all(network.loopback_only(pid) for pid in pids)
+
+
 def test_a_ray_sweep_stopped_and_resumed_over_two_nodes_equals_the_local_one(
     inputs, cluster, local_sweep
 ):

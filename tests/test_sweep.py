@@ -6,6 +6,7 @@ take seconds each, so they share one module-scoped sweep of two runs and work on
 
 import csv
 import dataclasses
+import fcntl
 import json
 import math
 import os
@@ -23,7 +24,7 @@ import pytest
 from experiments.sweep.axes import parse_grid, parse_seeds, parse_sets, parse_variants
 from experiments.sweep.base import read_base
 from experiments.sweep.plan import NOT_HASHED, Plan, Run, prepare
-from experiments.sweep.ray_backend import parse_resources
+from experiments.sweep.ray_backend import RayBackend, parse_resources
 from experiments.sweep.ray_connect import import_ray
 from experiments.sweep.report import TIMING_COLUMNS, write_results
 from experiments.sweep.results import collect_results
@@ -833,6 +834,26 @@ def test_a_stop_request_just_before_a_child_starts_starts_nothing(tmp_path, fake
     assert started == [False]
     assert not (run.run_dir / "train.log").exists()
     assert not (run.run_dir / STATUS_FILE).exists()
+
+
+def test_the_ray_backend_takes_the_runs_lock_before_writing_into_its_folder(
+    tmp_path, fake_scene
+):
+    """The Ray backend's driver holds the run's flock as the local backend does: where
+    another process holds it, the run is 'busy' and nothing (run.flags, sweep_run.json,
+    an attempt record) is written into its folder, and no task is started."""
+    plan = prepare(tmp_path / "s", data_dir=str(fake_scene), eval_max_images=1)
+    run = plan.runs[0]
+    backend = RayBackend.__new__(RayBackend)  # No cluster: call() must not be reached.
+    backend.call = lambda *args: pytest.fail("a task was started for a busy run")
+    run.run_dir.mkdir(parents=True)
+    other = os.open(run.run_dir / ".lock", os.O_RDWR | os.O_CREAT)
+    try:
+        fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert Sweeper(plan, backend=backend).run_one(1, run) == "busy"
+    finally:
+        os.close(other)
+    assert sorted(p.name for p in run.run_dir.iterdir()) == [".lock"]
 
 
 def test_the_ray_backend_without_ray_says_how_to_install_it(monkeypatch):
