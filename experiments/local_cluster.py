@@ -23,6 +23,8 @@ import sys
 import tempfile
 import time
 
+from experiments import private_network as network
+
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 RAY = str(pathlib.Path(sys.executable).parent / "ray")
 # Holds the namespace the nodes are started in: it makes it (a fresh, single-threaded
@@ -47,18 +49,8 @@ class NoPrivateNetwork(RuntimeError):
 
 def session_pids(sid: int) -> list[int]:
     """Every live process of session sid (a `ray start` we made is its session leader)."""
-    pids = []
-    for entry in pathlib.Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        fields = stat.rsplit(")", 1)[1].split()
-        if int(fields[3]) == sid and fields[0] != "Z":
-            pids.append(int(entry.name))
-    return pids
+    table = network.process_table()
+    return [pid for pid, fields in table.items() if int(fields[3]) == sid and fields[0] != "Z"]
 
 
 def kill_session(sid: int, sig: int = signal.SIGKILL) -> None:

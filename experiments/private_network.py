@@ -230,9 +230,10 @@ def listeners(pids: list[int]) -> list[Listener]:
     return found
 
 
-def descendants(pid: int) -> list[int]:
-    """pid and every live process below it (by parent links in /proc)."""
-    children: dict[int, list[int]] = {}
+def process_table() -> dict[int, list[str]]:
+    """Every process's /proc/<pid>/stat fields after its name (state, parent, process
+    group, session, ...), by pid; processes gone meanwhile are left out."""
+    table = {}
     for entry in pathlib.Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
@@ -240,8 +241,15 @@ def descendants(pid: int) -> list[int]:
             stat = (entry / "stat").read_text()
         except OSError:
             continue
-        parent = int(stat.rsplit(")", 1)[1].split()[1])
-        children.setdefault(parent, []).append(int(entry.name))
+        table[int(entry.name)] = stat.rsplit(")", 1)[1].split()
+    return table
+
+
+def descendants(pid: int) -> list[int]:
+    """pid and every live process below it (by parent links in /proc)."""
+    children: dict[int, list[int]] = {}
+    for child, fields in process_table().items():
+        children.setdefault(int(fields[1]), []).append(child)
     found, todo = [], [pid]
     while todo:
         current = todo.pop()
