@@ -57,7 +57,6 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
-from experiments import run_folders
 from experiments.benchmark_fields import time_encodings
 from experiments.benchmark_samplers import compare_samplers
 from experiments.benchmark_timing import (
@@ -74,6 +73,7 @@ from jaxnerf import devices
 from jaxnerf.errors import run_main
 from jaxnerf.nerf import model, rays, reference
 from jaxnerf.nerf.samplers import hierarchical, sampler_for
+from jaxnerf.reports import run_folders
 from jaxnerf.runs import run_folder
 from jaxnerf.training import train_step
 

@@ -29,10 +29,10 @@ import imageio.v3 as iio
 import numpy as np
 from absl import app, flags
 
-from experiments import seed_noise
-from experiments.run_folders import newest_test_metrics, training_seconds
 from jaxnerf import devices
 from jaxnerf.errors import ConfigError, run_main
+from jaxnerf.reports import seed_noise
+from jaxnerf.reports.run_folders import newest_test_metrics, training_seconds
 from jaxnerf.scenes import blender_reader, builtin, capture_layouts, ray_tracer
 
 SIZE = 256

@@ -18,7 +18,7 @@ runs the sweep labelled `complete` (experiments/sweeps/findings_*.flags). Then:
   no-PE row, each a mean over the seeds that trained in one attempt.
 
 Writes findings.md (the axes as tables: mean ± std over seeds, the difference to the
-complete model ± its standard error, experiments/seed_noise.py), findings.csv and,
+complete model ± its standard error, jaxnerf/reports/seed_noise.py), findings.csv and,
 with matplotlib, psnr_vs_L.png, psnr_vs_samples.png and time_to_quality.png.
 """
 
@@ -34,9 +34,9 @@ from typing import Any
 
 from absl import app, flags
 
-from experiments import run_folders, seed_noise
 from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.nerf.samplers import sampler_named
+from jaxnerf.reports import run_folders, seed_noise
 
 _TIMED_ROWS = {"complete": "complete model", "no_pe": "no positional encoding"}
 
@@ -280,7 +280,7 @@ def write_report(runs: Sequence[Run], out: pathlib.Path, title: str) -> list[pat
     lines += [
         "A figure is the mean ± the sample standard deviation over the seeds listed; Δ is "
         "the setting's mean minus the complete model's ± its standard error "
-        f"(experiments/seed_noise.py): an ordering only beyond {seed_noise.RESOLVED_SIGMAS:g} "
+        f"(jaxnerf/reports/seed_noise.py): an ordering only beyond {seed_noise.RESOLVED_SIGMAS:g} "
         "of them; marked *: one seed, the complete model's spread standing in.",
     ]
     written = [out / "findings.md", out / "findings.csv"]

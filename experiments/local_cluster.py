@@ -23,7 +23,7 @@ import sys
 import tempfile
 import time
 
-from experiments import private_network as network
+from jaxnerf.hosts import private_network as network
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 RAY = str(pathlib.Path(sys.executable).parent / "ray")
@@ -107,7 +107,7 @@ class LocalCluster:
         self.nodes: dict[str, subprocess.Popen] = {}
         self.holder = subprocess.Popen(
             # -I -S: nothing but the module is imported before the namespace is made.
-            [sys.executable, "-I", "-S", "-c", _HOLDER, str(REPO_ROOT / "experiments")],
+            [sys.executable, "-I", "-S", "-c", _HOLDER, str(pathlib.Path(network.__file__).parent)],
             cwd=REPO_ROOT, stdout=subprocess.PIPE,
             text=True, start_new_session=True,
         )  # fmt: skip

@@ -9,9 +9,9 @@ import dataclasses
 import pathlib
 from collections.abc import Sequence
 
-from experiments import run_folders, seed_noise
-from experiments.paper_figures import ABLATION_ROWS, DIGITS, PAPER, SCENES
 from experiments.paper_runs import RunRecord, cell_figures, scene_key
+from jaxnerf.reports import run_folders, seed_noise
+from jaxnerf.reports.paper_figures import ABLATION_ROWS, DIGITS, PAPER, SCENES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,9 +104,7 @@ def ablation_tables(records: Sequence[RunRecord]) -> list[AblationTable]:
         backbones = sorted({r.lpips_backbone for rs in by_row.values() for r in rs
                             if r.lpips_backbone})  # fmt: skip
         tables.append(
-            AblationTable(
-                dataset, folder, sampler, source, tuple(rows), tuple(backbones), encoding
-            )
+            AblationTable(dataset, folder, sampler, source, tuple(rows), tuple(backbones), encoding)
         )
     return tables
 

@@ -10,10 +10,10 @@ import statistics
 from collections.abc import Sequence
 from typing import Any
 
-from experiments import run_folders
-from experiments.paper_figures import _SCENE_ALIASES, ABLATION_ROWS, SCENES, Figures
 from jaxnerf.errors import ConfigError
 from jaxnerf.nerf.samplers import sampler_named
+from jaxnerf.reports import run_folders
+from jaxnerf.reports.paper_figures import _SCENE_ALIASES, ABLATION_ROWS, SCENES, Figures
 
 
 @dataclasses.dataclass(frozen=True)

@@ -33,9 +33,10 @@ no run show "-", and a mean over some of a dataset's scenes shows no difference 
 paper's mean over all of them (the per-scene tables compare scene by scene). LPIPS shows
 "not computed" unless every run of the cell has it.
 
-The paper's figures are in experiments/paper_figures.py, transcribed from Mildenhall et al., "NeRF:
-Representing Scenes as Neural Radiance Fields for View Synthesis", ECCV 2020
-(arXiv:2003.08934v2): Table 1, Table 2, and the supplement's Tables 3-6.
+The paper's figures are in jaxnerf/reports/paper_figures.py, transcribed from
+Mildenhall et al., "NeRF: Representing Scenes as Neural Radiance Fields for View
+Synthesis", ECCV 2020 (arXiv:2003.08934v2): Table 1, Table 2, and the supplement's
+Tables 3-6.
 """
 
 from __future__ import annotations
@@ -48,9 +49,12 @@ from typing import Any
 
 from absl import app, flags
 
-from experiments import run_folders
 from experiments.paper_ablation import ablation_markdown, ablation_tables, write_ablation_csv
-from experiments.paper_figures import (
+from experiments.paper_runs import RunRecord, find_runs, mean_over_scenes, scene_cells
+from jaxnerf.errors import ConfigError, run_main
+from jaxnerf.nerf.samplers import sampler_named
+from jaxnerf.reports import run_folders
+from jaxnerf.reports.paper_figures import (
     ABLATION_ROWS,
     DATASETS,
     DIGITS,
@@ -59,9 +63,6 @@ from experiments.paper_figures import (
     SOURCE,
     Figures,
 )
-from experiments.paper_runs import RunRecord, find_runs, mean_over_scenes, scene_cells
-from jaxnerf.errors import ConfigError, run_main
-from jaxnerf.nerf.samplers import sampler_named
 
 _METRIC_NAMES = {"psnr": "PSNR↑", "ssim": "SSIM↑", "lpips": "LPIPS↓"}
 
@@ -303,7 +304,7 @@ def write_report(records: Sequence[RunRecord], out: pathlib.Path) -> list[pathli
         "# The NeRF paper's tables beside ours",
         "",
         f"The paper's figures: {SOURCE}; Table 1, Table 2 and the supplement's Tables 3-6 "
-        "(transcribed in experiments/paper_figures.py). Ours: the runs listed at the end. "
+        "(transcribed in jaxnerf/reports/paper_figures.py). Ours: the runs listed at the end. "
         '"-": no figure (no run, or nothing to compare).',
         "",
     ]

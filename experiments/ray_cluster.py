@@ -1,7 +1,7 @@
 """A Ray cluster of several nodes on this machine, to try or measure --backend=ray.
 
     python -m experiments.ray_cluster --nodes=2 --cpus_per_node=1 --command="python -m \\
-        experiments.sweep --flagfile=experiments/sweeps/smoke.flags --backend=ray \\
+        jaxnerf.sweep --flagfile=experiments/sweeps/smoke.flags --backend=ray \\
         --ray_address={address} --ray_cpus_per_run=1"
 
 starts a head and --nodes - 1 more nodes (`ray start --block`, each its own process
@@ -41,7 +41,7 @@ def main(argv: list[str]) -> None:
     FLAGS = flags.FLAGS
     command = shlex.split(FLAGS.command)
     if not command:
-        raise ConfigError('--command is required, e.g. --command="python -m experiments.sweep ..."')
+        raise ConfigError('--command is required, e.g. --command="python -m jaxnerf.sweep ..."')
     if FLAGS.nodes < 1 or FLAGS.cpus_per_node < 1:
         raise ConfigError("--nodes and --cpus_per_node must be >= 1.")
     try:

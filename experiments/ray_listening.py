@@ -26,10 +26,10 @@ import time
 
 from absl import app, flags, logging
 
-from experiments import private_network as network
 from experiments.local_cluster import RAY, session_pids, stop_session
 from jaxnerf import devices
 from jaxnerf.errors import ConfigError, run_main
+from jaxnerf.hosts import private_network as network
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 OTHER_ADDRESS = "192.0.2.10"

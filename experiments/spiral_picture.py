@@ -21,8 +21,8 @@ import imageio.v3 as iio
 import numpy as np
 from absl import app, flags
 
-from experiments import run_folders
 from jaxnerf.errors import ConfigError, run_main
+from jaxnerf.reports import run_folders
 
 
 def define_flags() -> None:

@@ -19,10 +19,10 @@ import imageio.v3 as iio
 import numpy as np
 from absl import app, flags
 
-from experiments import run_folders
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.export.images import to_uint8
+from jaxnerf.reports import run_folders
 from jaxnerf.scenes import datasets
 
 

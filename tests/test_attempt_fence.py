@@ -1,5 +1,5 @@
 """jaxnerf/runs/attempt_fence.py: a stale attempt of a run writes nothing; and the
-sweep's launcher (experiments/sweep/child.py), which starts each child pinned and tied
+sweep's launcher (jaxnerf/sweep/child.py), which starts each child pinned and tied
 to its parent's life."""
 
 import json
@@ -12,8 +12,8 @@ import time
 
 import pytest
 
-from experiments.sweep.child import launcher, run_logged
 from jaxnerf.runs import attempt_fence
+from jaxnerf.sweep.child import launcher, run_logged
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -134,7 +134,7 @@ def test_the_launcher_pins_the_child_and_ties_it_to_its_parent(tmp_path):
     assert shown.stdout.strip() == f"[{core}]"
     parent_code = (
         "import subprocess, sys, time\n"
-        "from experiments.sweep.child import launcher\n"
+        "from jaxnerf.sweep.child import launcher\n"
         "child = subprocess.Popen([*launcher(die_with_parent=True), 'sleep', '60'])\n"
         "print(child.pid, flush=True)\n"
         "time.sleep(60)\n"

@@ -1,4 +1,4 @@
-"""experiments.sweep --backend=ray on a real two-node Ray cluster that the tests start.
+"""jaxnerf.sweep --backend=ray on a real two-node Ray cluster that the tests start.
 
 The cluster: a head and a second node (`ray start --block`, each its own session, each
 with one CPU and one `sweep_slot`, so that two runs at a time land one on each node;
@@ -29,13 +29,13 @@ import time
 
 import pytest
 
-from experiments import private_network as network
 from experiments.local_cluster import LocalCluster, NoPrivateNetwork, kill_session, session_pids
-from experiments.sweep.locks import SLOT_ROOT
-from experiments.sweep.plan import prepare
-from experiments.sweep.report import TIMING_COLUMNS
+from jaxnerf.hosts import private_network as network
 from jaxnerf.runs.attempt_fence import STALE_EXIT_CODE, read_attempt
 from jaxnerf.scenes import builtin as scene
+from jaxnerf.sweep.locks import SLOT_ROOT
+from jaxnerf.sweep.plan import prepare
+from jaxnerf.sweep.report import TIMING_COLUMNS
 from tests.test_sweep import TINY_BASE
 
 pytestmark = pytest.mark.slow
@@ -92,7 +92,7 @@ def cluster_and_local_sweep(inputs):
     one CPU a run as on the cluster, trains while the cluster starts."""
     local_dir = inputs["root"] / "local"
     local = subprocess.Popen(
-        [sys.executable, "-m", "experiments.sweep", *_args(inputs, local_dir), "--parallel=2",
+        [sys.executable, "-m", "jaxnerf.sweep", *_args(inputs, local_dir), "--parallel=2",
          "--cpus_per_run=1"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO_ROOT,
         env=_env(inputs), start_new_session=True,
@@ -141,7 +141,7 @@ def _env(inputs, cluster: LocalCluster | None = None) -> dict[str, str]:
 def _ray_sweep(
     inputs, cluster: LocalCluster, sweep_dir: pathlib.Path, seeds: str = SEEDS
 ) -> subprocess.Popen:
-    command = [*cluster.ns, sys.executable, "-m", "experiments.sweep",
+    command = [*cluster.ns, sys.executable, "-m", "jaxnerf.sweep",
                *_args(inputs, sweep_dir, seeds),
                "--backend=ray", f"--ray_address={cluster.address}", "--ray_cpus_per_run=1",
                "--ray_resources=sweep_slot=1", "--ray_max_retries=3"]  # fmt: skip
@@ -509,7 +509,7 @@ def test_a_private_cluster_neither_waits_for_nor_joins_a_stale_one(inputs, local
     current = _stale_cluster_file(tmp_path / "tmp", "127.0.0.1:9")
     env = dict(_env(inputs), HOME=str(home), RAY_TMPDIR=str(tmp_path / "tmp"))
     env.pop("RAY_AUTH_TOKEN_PATH", None)
-    command = [sys.executable, "-m", "experiments.sweep",
+    command = [sys.executable, "-m", "jaxnerf.sweep",
                *_args(inputs, sweep_dir, "0", grid=one), "--backend=ray",
                "--ray_address=local", "--ray_cpus_per_run=1"]  # fmt: skip
     began = time.monotonic()
@@ -583,7 +583,7 @@ def test_a_private_cluster_of_a_user_who_is_not_root(inputs, cluster, local_swee
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")  # fmt: skip
     for name in ("RAY_AUTH_TOKEN_PATH", "XDG_RUNTIME_DIR", "RAY_ADDRESS"):
         env.pop(name, None)
-    command = [*_as_nobody(nobodys_folder / "stash"), sys.executable, "-m", "experiments.sweep",
+    command = [*_as_nobody(nobodys_folder / "stash"), sys.executable, "-m", "jaxnerf.sweep",
                f"--base={base}", "--grid=num_freqs_xyz=0", "--seeds=0", f"--data_dir={data_dir}",
                f"--sweep_dir={mine['sweep']}", "--eval_max_images=1", "--backend=ray",
                "--ray_address=local", "--ray_cpus_per_run=1"]  # fmt: skip
@@ -614,7 +614,7 @@ def test_a_private_cluster_that_no_namespace_can_hold_is_refused(inputs, tmp_pat
                      "echo 0 > /proc/sys/user/max_user_namespaces && exec setpriv "
                      '--bounding-set=-all --inh-caps=-all -- "$0" "$@"']  # fmt: skip
     sweep_dir = tmp_path / "refused"
-    command = [*no_namespaces, sys.executable, "-m", "experiments.sweep",
+    command = [*no_namespaces, sys.executable, "-m", "jaxnerf.sweep",
                *_args(inputs, sweep_dir, "0"), "--backend=ray", "--ray_address=local"]  # fmt: skip
     result = subprocess.run(
         command, capture_output=True, text=True, cwd=REPO_ROOT, env=_env(inputs), timeout=120

@@ -14,7 +14,8 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 APPS = {
     "jaxnerf.train", "jaxnerf.eval", "jaxnerf.render", "jaxnerf.check", "jaxnerf.lpips_weights",
     "jaxnerf.mesh", "jaxnerf.view", "jaxnerf.capture",
-    "experiments.benchmark", "experiments.sweep", "experiments.paper_table",
+    "jaxnerf.sweep", "experiments.sweep",
+    "experiments.benchmark", "experiments.paper_table",
     "experiments.findings", "experiments.capture_check",
     "experiments.viewer_overhead", "experiments.views_picture", "experiments.spiral_picture",
     "experiments.ray_cluster", "experiments.ray_listening", "experiments.device_memory",
@@ -35,6 +36,9 @@ LAYERS = {
                          "jaxnerf.nerf", "jaxnerf.scenes"},
     "jaxnerf.runs": {"jaxnerf.errors", "jaxnerf.config", "jaxnerf.devices", "jaxnerf.metrics",
                      "jaxnerf.nerf", "jaxnerf.scenes", "jaxnerf.export", "jaxnerf.training"},
+    # What the sweep's reports and the figure scripts share; a private network's host.
+    "jaxnerf.reports": {"jaxnerf.errors", "jaxnerf.config"},
+    "jaxnerf.hosts": set(),
     "jaxnerf.viewer": {"jaxnerf.errors", "jaxnerf.config", "jaxnerf.devices", "jaxnerf.nerf",
                        "jaxnerf.scenes", "jaxnerf.export"},
 }  # fmt: skip
@@ -210,3 +214,15 @@ def test_every_sampler_name_has_its_implementation():
     assert tuple(samplers.SAMPLERS) == config_lib.SAMPLER_NAMES
     for name, sampler in samplers.SAMPLERS.items():
         assert sampler.name == name and set(sampler.sums) >= {"acc_min", "acc_max"}
+
+
+def test_nothing_in_the_package_imports_the_experiments():
+    """jaxnerf/ installs alone (pip install .): experiments/ sits on top of it."""
+    reaching = [
+        (module, dep)
+        for module, deps in _graph().items()
+        if module.startswith("jaxnerf")
+        for dep in deps
+        if dep == "experiments" or dep.startswith("experiments.")
+    ]
+    assert not reaching, reaching

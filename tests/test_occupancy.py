@@ -625,7 +625,7 @@ def test_culling_drops_only_steps_behind_opaque_matter():
 
 
 def test_a_sweep_can_sweep_the_sampler():
-    from experiments.sweep.axes import parse_grid
+    from jaxnerf.sweep.axes import parse_grid
 
     (axis,) = parse_grid(["sampler=hierarchical,occupancy"])
     assert [p.overrides for p in axis.points] == [

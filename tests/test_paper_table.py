@@ -14,11 +14,11 @@ import sys
 import pytest
 
 from experiments import paper_ablation, paper_runs
-from experiments import paper_figures as figures
 from experiments import paper_table as pt
-from experiments.sweep.plan import prepare
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
+from jaxnerf.reports import paper_figures as figures
+from jaxnerf.sweep.plan import prepare
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -249,7 +249,7 @@ def test_labelled_occupancy_runs_give_table2_as_differences_with_seed_noise(tmp_
 
 
 def test_one_seed_on_both_sides_claims_no_ordering():
-    from experiments import seed_noise
+    from jaxnerf.reports import seed_noise
 
     d = seed_noise.difference(seed_noise.spread([30.0]), seed_noise.spread([31.0]))
     assert d.sigma is None and not d.resolved and "no ordering" in d.verdict(-1.0)
@@ -314,7 +314,7 @@ def test_an_encoding_sweep_keeps_hash_runs_out_of_the_papers_cells(tmp_path):
 
 
 def test_folder_list_joins_the_comma_pieces_of_a_sweep_run_folder(tmp_path):
-    from experiments import run_folders
+    from jaxnerf.reports import run_folders
 
     sweep_run = tmp_path / "variant=no_h,seed=0__1a2b3c4d"
     plain = tmp_path / "lego_cpu"

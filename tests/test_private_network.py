@@ -1,4 +1,4 @@
-"""experiments/private_network.py: what a process listens on, read from /proc, and the
+"""jaxnerf/hosts/private_network.py: what a process listens on, read from /proc, and the
 loopback-only namespace a private cluster lives in."""
 
 import os
@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from experiments import private_network as network
+from jaxnerf.hosts import private_network as network
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -59,7 +59,7 @@ def test_a_fresh_network_namespace_holds_loopback_alone():
     user namespace around one): loopback alone, up, and a wildcard socket there reaches
     loopback only."""
     code = (
-        "import socket; from experiments import private_network as network; "
+        "import socket; from jaxnerf.hosts import private_network as network; "
         "how = network.enter_private_network(); "
         "s = socket.socket(); s.bind(('0.0.0.0', 0)); s.listen(); "
         "(l,) = [l for l in network.listeners([__import__('os').getpid()])]; "

@@ -10,10 +10,10 @@ import types
 import pytest
 
 from experiments import local_cluster
-from experiments.sweep import ray_connect
-from experiments.sweep.ray_attempts import NodeDeclaredDead, retry_reason
-from experiments.sweep.ray_backend import RayBackend
 from jaxnerf.errors import ConfigError
+from jaxnerf.sweep import ray_connect
+from jaxnerf.sweep.ray_attempts import NodeDeclaredDead, retry_reason
+from jaxnerf.sweep.ray_backend import RayBackend
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
 

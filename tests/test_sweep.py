@@ -1,4 +1,4 @@
-"""experiments/sweep/: parsing the grid, naming runs, results, and a tiny sweep end to end.
+"""jaxnerf/sweep/: parsing the grid, naming runs, results, and a tiny sweep end to end.
 
 The end-to-end tests start real train and eval processes, whose JAX start and compiles
 take seconds each, so they share one module-scoped sweep of two runs and work on copies.
@@ -21,19 +21,19 @@ import types
 
 import pytest
 
-from experiments.sweep.axes import parse_grid, parse_seeds, parse_sets, parse_variants
-from experiments.sweep.base import read_base
-from experiments.sweep.plan import NOT_HASHED, Plan, Run, prepare
-from experiments.sweep.ray_backend import RayBackend, parse_resources
-from experiments.sweep.ray_connect import import_ray
-from experiments.sweep.report import TIMING_COLUMNS, write_results
-from experiments.sweep.results import collect_results
-from experiments.sweep.runner import LocalBackend, Sweeper
-from experiments.sweep.state import STATUS_FILE, is_finished
 from jaxnerf import config as config_lib
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 from jaxnerf.scenes import builtin as scene
+from jaxnerf.sweep.axes import parse_grid, parse_seeds, parse_sets, parse_variants
+from jaxnerf.sweep.base import read_base
+from jaxnerf.sweep.plan import NOT_HASHED, Plan, Run, prepare
+from jaxnerf.sweep.ray_backend import RayBackend, parse_resources
+from jaxnerf.sweep.ray_connect import import_ray
+from jaxnerf.sweep.report import TIMING_COLUMNS, write_results
+from jaxnerf.sweep.results import collect_results
+from jaxnerf.sweep.runner import LocalBackend, Sweeper
+from jaxnerf.sweep.state import STATUS_FILE, is_finished
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -90,7 +90,7 @@ def _sweep_cli(*args: str, cache_dir: pathlib.Path | None = None) -> subprocess.
             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
         )
     return subprocess.run(
-        [sys.executable, "-m", "experiments.sweep", *args],
+        [sys.executable, "-m", "jaxnerf.sweep", *args],
         capture_output=True,
         text=True,
         cwd=REPO_ROOT,
@@ -246,7 +246,7 @@ def test_run_names_are_readable_stable_and_distinct(tmp_path):
         assert not {r.name for r in other.runs} & set(names)
     # The hash does not depend on Python's per-process hash seed.
     code = (
-        "import json, sys; from experiments.sweep.plan import prepare; "
+        "import json, sys; from jaxnerf.sweep.plan import prepare; "
         "p = prepare(sys.argv[1], grid=json.loads(sys.argv[2]), sets=['max_steps=300'], "
         "seeds='0,1', data_dir=sys.argv[3]); print(json.dumps([r.name for r in p.runs]))"
     )
@@ -454,7 +454,7 @@ def test_results_have_per_scene_rows_and_the_mean_over_scenes(tmp_path):
             continue  # Not finished.
         psnr[run.name] = 20.0 + i
         _fake_metrics(run, psnr=psnr[run.name], eval_max_images=1)
-    written, _ = write_results(plan, "python -m experiments.sweep ...")
+    written, _ = write_results(plan, "python -m jaxnerf.sweep ...")
     assert "results_scene_mean.csv" in {p.name for p in written}
     runs = _read_csv(plan.sweep_dir / "results.csv")
     assert [(r["scene"], r["variant"], r["seed"]) for r in runs[:3]] == [
@@ -529,7 +529,7 @@ def test_results_average_over_seeds_and_plot_each_axis(tmp_path, fake_scene):
         _fake_metrics(run, psnr=20.0 + i, eval_max_images=2)
     # Evaluated on another number of test images than asked for: not finished.
     _fake_metrics(plan.runs[-1], psnr=99.0, eval_max_images=1)
-    written, note = write_results(plan, "python -m experiments.sweep ...")
+    written, note = write_results(plan, "python -m jaxnerf.sweep ...")
     assert note is None
     assert {p.name for p in written if p.suffix == ".png"} == {
         "psnr_vs_variant.png",
@@ -576,7 +576,7 @@ def test_report_compares_each_setting_to_the_first_with_its_seed_noise(tmp_path,
         values = psnr[run.setting[0]]
         if run.seed < len(values):
             _fake_metrics(run, values[run.seed], 2, lpips=0.1 + 0.01 * run.seed)
-    write_results(plan, "python -m experiments.sweep ...")
+    write_results(plan, "python -m jaxnerf.sweep ...")
     summary = {s["variant"]: s for s in _read_csv(plan.sweep_dir / "results_summary.csv")}
     assert float(summary["no_vd"]["lpips_mean"]) == pytest.approx(0.11)
     assert float(summary["no_vd"]["lpips_std"]) == pytest.approx(0.01)
@@ -760,7 +760,7 @@ def test_a_sweep_stopped_by_sigterm_leaves_its_runs_resumable(tiny_inputs, tmp_p
             f"--data_dir={data_dir}", f"--sweep_dir={sweep_dir}", "--eval_max_images=1",
             "--parallel=2"]  # fmt: skip
     proc = subprocess.Popen(
-        [sys.executable, "-m", "experiments.sweep", *args], stdout=subprocess.PIPE,
+        [sys.executable, "-m", "jaxnerf.sweep", *args], stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True, cwd=REPO_ROOT, env=env,
     )  # fmt: skip
     try:
@@ -836,9 +836,7 @@ def test_a_stop_request_just_before_a_child_starts_starts_nothing(tmp_path, fake
     assert not (run.run_dir / STATUS_FILE).exists()
 
 
-def test_the_ray_backend_takes_the_runs_lock_before_writing_into_its_folder(
-    tmp_path, fake_scene
-):
+def test_the_ray_backend_takes_the_runs_lock_before_writing_into_its_folder(tmp_path, fake_scene):
     """The Ray backend's driver holds the run's flock as the local backend does: where
     another process holds it, the run is 'busy' and nothing (run.flags, sweep_run.json,
     an attempt record) is written into its folder, and no task is started."""
@@ -888,3 +886,18 @@ def test_ray_resources_parse_and_name_the_flag_on_errors():
     for bad in ("gpu_a100", "x=0", "=1", "x=two"):
         with pytest.raises(ConfigError, match="--ray_resources"):
             parse_resources(bad)
+
+
+def test_the_old_sweep_command_forwards_to_the_package(tmp_path, fake_scene):
+    """`python -m experiments.sweep` goes on working for one release: it says where the
+    sweep moved and runs `python -m jaxnerf.sweep` with the same flags."""
+    old = subprocess.run(
+        [sys.executable, "-m", "experiments.sweep", f"--data_dir={fake_scene}",
+         f"--sweep_dir={tmp_path / 's'}", "--grid=num_freqs_xyz=0,2", "--dry_run"],
+        capture_output=True, text=True, cwd=REPO_ROOT, timeout=120,
+    )  # fmt: skip
+    assert old.returncode == 0, old.stderr
+    assert "experiments.sweep moved to jaxnerf.sweep" in old.stderr
+    new = _sweep_cli(f"--data_dir={fake_scene}", f"--sweep_dir={tmp_path / 's'}",
+                     "--grid=num_freqs_xyz=0,2", "--dry_run")  # fmt: skip
+    assert new.returncode == 0 and old.stdout == new.stdout and "2 runs" in new.stdout

@@ -1,4 +1,4 @@
-"""experiments/sweep/locks.py: the sweep's lease on its folder, and CPU slots."""
+"""jaxnerf/sweep/locks.py: the sweep's lease on its folder, and CPU slots."""
 
 import json
 import os
@@ -8,8 +8,8 @@ import sys
 
 import pytest
 
-from experiments.sweep.locks import LEASE_FILE, CpuSlots, SweepLease, cpu_slot_folder
 from jaxnerf.errors import ConfigError
+from jaxnerf.sweep.locks import LEASE_FILE, CpuSlots, SweepLease, cpu_slot_folder
 
 
 def test_one_sweep_per_folder_and_the_lease_goes_with_the_sweep(tmp_path):

@@ -1,14 +1,17 @@
-"""`python -m experiments.sweep`: defines the sweep's flags and runs its main()."""
+"""`python -m experiments.sweep`: forwards to `python -m jaxnerf.sweep`, where the sweep
+now lives (installed with the package), for one release; says so once."""
 
-from absl import app
-
-from experiments import sweep
-from experiments.sweep import cli
-from jaxnerf.errors import run_main
-
-# absl's --help prints the main module's docstring: make it the package's usage text.
-__doc__ = sweep.__doc__
+import os
+import runpy
+import sys
 
 if __name__ == "__main__":
-    cli.define_flags()
-    app.run(lambda argv: run_main(cli.main, argv))
+    # The private cluster's namespace executes the sweep again: one notice, not two.
+    if "JAXNERF_PRIVATE_NETWORK" not in os.environ:
+        print(
+            "experiments.sweep moved to jaxnerf.sweep: run `python -m jaxnerf.sweep` "
+            "(the same flags); this forwarding goes in the next release.",
+            file=sys.stderr,
+            flush=True,
+        )
+    runpy.run_module("jaxnerf.sweep", run_name="__main__", alter_sys=True)

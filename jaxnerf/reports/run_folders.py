@@ -1,7 +1,7 @@
 """What the reports read from a run folder's name and files, for every report alike.
 
 A sweep names its runs by their swept values, `scene=lego,variant=no_h,seed=0__<hash>`
-(experiments/sweep/plan.py); evaluations write eval_test_<step>/metrics.json.
+(jaxnerf/sweep/plan.py); evaluations write eval_test_<step>/metrics.json.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 The driver (this process) still plans, decides what each run needs, holds each run's
 lock and writes every record and report; Ray only places the children. A task runs the
-same command as the local backend (experiments/sweep/node.py's run_child), with its
+same command as the local backend (jaxnerf/sweep/node.py's run_child), with its
 output appended to the run's log on storage every node sees, which the driver reads as
 it grows for the progress lines.
 
@@ -15,7 +15,7 @@ folder only while that number is current: a node that was only cut off and wakes
 later writes nothing. A child that exits with an error is an answer, not a fault, and is
 not retried.
 
-Joining or starting the cluster is experiments/sweep/ray_connect.py's. Ray is an
+Joining or starting the cluster is jaxnerf/sweep/ray_connect.py's. Ray is an
 optional extra (`pip install -e '.[ray]'`): it is imported only there and here, only
 when --backend=ray asks for it.
 """
@@ -32,15 +32,15 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from experiments.sweep import node as node_tasks
-from experiments.sweep import ray_connect
-from experiments.sweep.child import PROGRESS_PREFIXES, child_env, forwarded_env, header_where
-from experiments.sweep.locks import RunLock
-from experiments.sweep.plan import Plan, Run
-from experiments.sweep.ray_attempts import Attempt, NodeDeclaredDead, retry_reason
-from experiments.sweep.runner import ChildResult
 from jaxnerf.errors import ConfigError
 from jaxnerf.runs import attempt_fence
+from jaxnerf.sweep import node as node_tasks
+from jaxnerf.sweep import ray_connect
+from jaxnerf.sweep.child import PROGRESS_PREFIXES, child_env, forwarded_env, header_where
+from jaxnerf.sweep.locks import RunLock
+from jaxnerf.sweep.plan import Plan, Run
+from jaxnerf.sweep.ray_attempts import Attempt, NodeDeclaredDead, retry_reason
+from jaxnerf.sweep.runner import ChildResult
 
 # The board's answer to a stop request: past this, the running tasks are cancelled.
 BOARD_SECONDS = 5.0
@@ -143,8 +143,6 @@ class RayBackend:
         address = self.options.address
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-        # Shipped by value, so that nodes need jaxnerf installed but not this checkout.
-        ray.cloudpickle.register_pickle_by_value(__import__("experiments"))
         nodes = [n for n in ray.nodes() if n.get("Alive")]
         self.node_names = {n["NodeID"]: n.get("NodeName", "") for n in nodes}
         if self.options.gpus_per_run < 0:

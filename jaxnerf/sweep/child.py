@@ -1,7 +1,7 @@
 """A run's child process (train or eval) with its output appended to the run's log.
 
 Shared by the two backends: the local runner calls run_logged on the sweep's machine,
-the Ray backend inside a task on the node Ray picked (experiments/sweep/node.py).
+the Ray backend inside a task on the node Ray picked (jaxnerf/sweep/node.py).
 """
 
 from __future__ import annotations

@@ -11,9 +11,9 @@ import csv
 import pathlib
 from collections.abc import Sequence
 
-from experiments import paper_figures, seed_noise
-from experiments.sweep.plan import Plan
-from experiments.sweep.results import (
+from jaxnerf.reports import paper_figures, seed_noise
+from jaxnerf.sweep.plan import Plan
+from jaxnerf.sweep.results import (
     RunResult,
     SceneMean,
     SettingSummary,

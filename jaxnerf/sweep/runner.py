@@ -4,7 +4,7 @@ Sweeper works through the runs and decides, for each, what to do (skip it, train
 resume it, evaluate it) and what to record; a backend starts the child processes. The
 local backend (LocalBackend, here) runs them on this machine, --parallel at a time,
 each under a flock on its folder that the children inherit; the Ray backend
-(experiments/sweep/ray_backend.py) runs each as a Ray task on the node Ray picks. Either
+(jaxnerf/sweep/ray_backend.py) runs each as a Ray task on the node Ray picks. Either
 way Ctrl-C or SIGTERM becomes a checkpoint and a clean stop of the running trainers.
 """
 
@@ -24,11 +24,13 @@ from collections.abc import Callable
 from concurrent import futures
 from typing import Any, Protocol
 
-from experiments.run_folders import is_finite_number, newest_test_metrics
-from experiments.sweep.child import child_env, launcher, run_logged
-from experiments.sweep.locks import CpuSlots, RunLock
-from experiments.sweep.plan import Plan, Run
-from experiments.sweep.state import (
+from jaxnerf import devices
+from jaxnerf.reports.run_folders import is_finite_number, newest_test_metrics
+from jaxnerf.runs import attempt_fence
+from jaxnerf.sweep.child import child_env, launcher, run_logged
+from jaxnerf.sweep.locks import CpuSlots, RunLock
+from jaxnerf.sweep.plan import Plan, Run
+from jaxnerf.sweep.state import (
     STATUS_FILE,
     config_conflict,
     is_finished,
@@ -37,8 +39,6 @@ from experiments.sweep.state import (
     write_json,
     write_run_flags,
 )
-from jaxnerf import devices
-from jaxnerf.runs import attempt_fence
 
 
 @dataclasses.dataclass

@@ -14,11 +14,11 @@ import pathlib
 import statistics
 from typing import Any
 
-from experiments.sweep.axes import format_value
-from experiments.sweep.plan import NOT_HASHED, Run
 from jaxnerf import config as config_lib
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
+from jaxnerf.sweep.axes import format_value
+from jaxnerf.sweep.plan import NOT_HASHED, Run
 
 STATUS_FILE = "sweep_run.json"
 
@@ -91,7 +91,7 @@ def write_run_flags(run: Run) -> pathlib.Path:
     """Writes run.flags: every field of the run's config, for jaxnerf.train --flagfile."""
     path = run.run_dir / "run.flags"
     lines = [
-        f"# The full config of sweep run {run.description}, written by experiments/sweep.py.",
+        f"# The full config of sweep run {run.description}, written by python -m jaxnerf.sweep.",
         f"# Repeat it: python -m jaxnerf.train --flagfile={path}",
     ]
     lines += [f"--{k}={format_value(v)}" for k, v in dataclasses.asdict(run.config).items()]

@@ -18,18 +18,18 @@ import string
 from collections.abc import Sequence
 from typing import Any
 
-from experiments.sweep.axes import Axis, Point, parse_grid, parse_seeds, parse_sets, parse_variants
-from experiments.sweep.base import (
+from jaxnerf import config as config_lib
+from jaxnerf.config import Config
+from jaxnerf.errors import ConfigError, DataError
+from jaxnerf.scenes import datasets as datasets_lib
+from jaxnerf.sweep.axes import Axis, Point, parse_grid, parse_seeds, parse_sets, parse_variants
+from jaxnerf.sweep.base import (
     check_scene,
     read_base,
     resolve_data_dir,
     scene_candidates,
     scene_problem,
 )
-from jaxnerf import config as config_lib
-from jaxnerf.config import Config
-from jaxnerf.errors import ConfigError, DataError
-from jaxnerf.scenes import datasets as datasets_lib
 
 # Fields left out of a run's hash: where files are, how often they are logged or saved,
 # and the rendering chunk. None changes the trained weights, and jaxnerf.train lets each

@@ -11,10 +11,10 @@ import dataclasses
 import statistics
 from collections.abc import Sequence
 
-from experiments import seed_noise
-from experiments.sweep.axes import Axis
-from experiments.sweep.plan import Plan, Run
-from experiments.sweep.state import (
+from jaxnerf.reports import seed_noise
+from jaxnerf.sweep.axes import Axis
+from jaxnerf.sweep.plan import Plan, Run
+from jaxnerf.sweep.state import (
     config_conflict,
     is_finished,
     median_rays_per_sec,

@@ -1,6 +1,6 @@
 """How an attempt of a run on Ray went, and whether another attempt may mend it.
 
-The driver (experiments/sweep/ray_backend.py) starts a run again when Ray reports that
+The driver (jaxnerf/sweep/ray_backend.py) starts a run again when Ray reports that
 its attempt's process or node was lost, and says which; any other error is the run's
 failure. Ray's exception types arrive as a module (ray.exceptions), so that this module
 needs no Ray to be imported.

@@ -6,7 +6,7 @@
 - --ray_address=local: a cluster of the sweep's own, started in a temporary folder of
   its own (never /tmp/ray, its ray_current_cluster file or ~/.ray) with a token of its
   own, inside the loopback-only network namespace the sweep moved into before it did
-  anything else (experiments/private_network.py). Before any run starts, the sockets of
+  anything else (jaxnerf/hosts/private_network.py). Before any run starts, the sockets of
   the cluster's processes are read back: one that answers on an address other than
   loopback stops the sweep.
 - host:port: the address is tried first with a time limit, so that a wrong or
@@ -24,8 +24,8 @@ import socket
 import tempfile
 from typing import Any
 
-from experiments import private_network as network
 from jaxnerf.errors import ConfigError
+from jaxnerf.hosts import private_network as network
 
 INSTALL_HINT = "--backend=ray needs Ray: pip install -e '.[ray]'"
 MIN_RAY = (2, 61)
@@ -83,7 +83,7 @@ def require_private_network() -> None:
         raise ConfigError(
             "--ray_address=local: this process is not in a loopback-only network "
             f"namespace (its addresses: {where}); run the sweep as `python -m "
-            "experiments.sweep`, which moves into one itself."
+            "jaxnerf.sweep`, which moves into one itself."
         )
 
 

@@ -2,8 +2,9 @@
 
 These functions run inside Ray workers, which may be on other machines: they take
 plain values (and the driver's stop board), touch only the run's folder and this node,
-and return plain dicts. The driver side is experiments/sweep/ray_backend.py; it ships
-this module by value, so a node needs jaxnerf installed but not this checkout.
+and return plain dicts. The driver side is jaxnerf/sweep/ray_backend.py; a node
+imports this module from its own jaxnerf, installed as the driver's is (`pip install
+'.[ray]'`).
 """
 
 from __future__ import annotations
@@ -19,9 +20,9 @@ import threading
 import time
 from typing import Any
 
-from experiments.sweep.child import child_env, launcher, run_logged
-from experiments.sweep.locks import CpuSlots
 from jaxnerf.runs import attempt_fence
+from jaxnerf.sweep.child import child_env, launcher, run_logged
+from jaxnerf.sweep.locks import CpuSlots
 
 PROBE_DIR = ".probe"
 # A running child whose task hears nothing from the driver's stop board for this long

@@ -1,6 +1,6 @@
 """The sweep's command line: its absl flags and main(), on top of the other modules.
 
-`python -m experiments.sweep` (__main__.py) defines the flags once and runs main(),
+`python -m jaxnerf.sweep` (__main__.py) defines the flags once and runs main(),
 which plans the sweep, runs it and writes the results.
 """
 
@@ -12,15 +12,15 @@ import sys
 
 from absl import flags, logging
 
-from experiments import private_network as network
-from experiments.sweep.locks import SweepLease
-from experiments.sweep.plan import Plan, prepare
-from experiments.sweep.ray_backend import RayBackend, RayOptions, parse_resources
-from experiments.sweep.ray_connect import import_ray, require_private_network
-from experiments.sweep.report import write_results
-from experiments.sweep.runner import Sweeper
-from experiments.sweep.state import is_finished, write_json
 from jaxnerf.errors import ConfigError
+from jaxnerf.hosts import private_network as network
+from jaxnerf.sweep.locks import SweepLease
+from jaxnerf.sweep.plan import Plan, prepare
+from jaxnerf.sweep.ray_backend import RayBackend, RayOptions, parse_resources
+from jaxnerf.sweep.ray_connect import import_ray, require_private_network
+from jaxnerf.sweep.report import write_results
+from jaxnerf.sweep.runner import Sweeper
+from jaxnerf.sweep.state import is_finished, write_json
 
 # absl files a flag under the module that defines it, and --help lists only the main
 # module's flags: disclaiming this module files the flags under define_flags' caller,
@@ -147,10 +147,10 @@ def _enter_private_network() -> None:
         return
     main_module = sys.modules.get("__main__")
     spec = getattr(main_module, "__spec__", None)
-    if spec is None or spec.name != "experiments.sweep.__main__":
+    if spec is None or spec.name != "jaxnerf.sweep.__main__":
         raise ConfigError(
             "--ray_address=local starts its cluster in a network namespace of its own, "
-            "for which the sweep executes itself again: run it as `python -m experiments.sweep`."
+            "for which the sweep executes itself again: run it as `python -m jaxnerf.sweep`."
         )
     sys.stdout.flush()
     network.private_exec(sys.orig_argv[1:])
@@ -186,7 +186,7 @@ def main(argv: list[str]) -> None:
         scenes=FLAGS.scenes,
         scenes_dir=FLAGS.scenes_dir,
     )
-    command = shlex.join(["python", "-m", "experiments.sweep", *sys.argv[1:]])
+    command = shlex.join(["python", "-m", "jaxnerf.sweep", *sys.argv[1:]])
     for path, why in plan.skipped_scenes:
         print(f"Skipping scene {path}: {why}.", flush=True)
     where = plan.data_dir
