@@ -74,6 +74,10 @@ def _app_modules() -> list[str]:
                 modules.append(f"{folder}.{path.stem}")
         for path in sorted((REPO_ROOT / folder).glob("*/__main__.py")):
             modules.append(f"{folder}.{path.parent.name}")
+        # An app package's other commands (python -m jaxnerf.sweep.paper_table).
+        for path in sorted((REPO_ROOT / folder).glob("*/*.py")):
+            if path.name != "__main__.py" and 'if __name__ == "__main__":' in path.read_text():
+                modules.append(f"{folder}.{path.parent.name}.{path.stem}")
     return modules
 
 

@@ -1,4 +1,4 @@
-"""experiments/findings.py: the L and sample-budget axes read off a sweep's runs, the
+"""jaxnerf/sweep/findings.py: the L and sample-budget axes read off a sweep's runs, the
 time-to-quality curves, the report. Run folders are written by hand: nothing trains."""
 
 import json
@@ -9,9 +9,9 @@ import sys
 
 import pytest
 
-from experiments import findings
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
+from jaxnerf.sweep import findings
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 OCCUPANCY = dict(sampler="occupancy", march_steps=384, samples_per_ray=7, max_samples_per_ray=24)
@@ -92,7 +92,7 @@ def test_time_to_quality_averages_the_seeds_that_trained_in_one_attempt(sweep_di
 @pytest.mark.slow
 def test_report_and_cli(sweep_dir, tmp_path):
     result = subprocess.run(
-        [sys.executable, "-m", "experiments.findings", f"--sweep_dir={sweep_dir}",
+        [sys.executable, "-m", "jaxnerf.sweep.findings", f"--sweep_dir={sweep_dir}",
          f"--out={tmp_path / 'out'}", "--title=fake"],
         capture_output=True, text=True, cwd=REPO_ROOT, timeout=120,
     )  # fmt: skip

@@ -37,7 +37,7 @@ LAYERS = {
     "jaxnerf.runs": {"jaxnerf.errors", "jaxnerf.config", "jaxnerf.devices", "jaxnerf.metrics",
                      "jaxnerf.nerf", "jaxnerf.scenes", "jaxnerf.export", "jaxnerf.training"},
     # What the sweep's reports and the figure scripts share; a private network's host.
-    "jaxnerf.reports": {"jaxnerf.errors", "jaxnerf.config"},
+    "jaxnerf.reports": {"jaxnerf.errors", "jaxnerf.config", "jaxnerf.nerf"},
     "jaxnerf.hosts": set(),
     "jaxnerf.viewer": {"jaxnerf.errors", "jaxnerf.config", "jaxnerf.devices", "jaxnerf.nerf",
                        "jaxnerf.scenes", "jaxnerf.export"},

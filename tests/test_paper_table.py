@@ -1,4 +1,4 @@
-"""experiments/paper_table.py: the paper's figures, which run fills which cell, the tables.
+"""jaxnerf/sweep/paper_table.py: the paper's figures, which run fills which cell, the tables.
 
 Run folders are written by hand (a config.json and a metrics.json each): nothing trains.
 """
@@ -13,11 +13,11 @@ import sys
 
 import pytest
 
-from experiments import paper_ablation, paper_runs
-from experiments import paper_table as pt
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
+from jaxnerf.reports import paper_ablation, paper_runs
 from jaxnerf.reports import paper_figures as figures
+from jaxnerf.sweep import paper_table as pt
 from jaxnerf.sweep.plan import prepare
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -180,7 +180,7 @@ def test_cli_writes_the_tables(fake_sweep, tmp_path):
         [
             sys.executable,
             "-m",
-            "experiments.paper_table",
+            "jaxnerf.sweep.paper_table",
             f"--runs={fake_sweep / 'a'},{fake_sweep / 'd'}",
             f"--out={tmp_path / 'out'}",
         ],

@@ -901,3 +901,17 @@ def test_the_old_sweep_command_forwards_to_the_package(tmp_path, fake_scene):
     new = _sweep_cli(f"--data_dir={fake_scene}", f"--sweep_dir={tmp_path / 's'}",
                      "--grid=num_freqs_xyz=0,2", "--dry_run")  # fmt: skip
     assert new.returncode == 0 and old.stdout == new.stdout and "2 runs" in new.stdout
+
+
+@pytest.mark.parametrize("report", ["paper_table", "findings"])
+def test_the_old_report_commands_forward_to_the_package(report):
+    """`python -m experiments.<report>` says where it moved and runs the package's."""
+    old = subprocess.run([sys.executable, "-m", f"experiments.{report}", "--helpfull"],
+                         capture_output=True, text=True, cwd=REPO_ROOT, timeout=120)  # fmt: skip
+    new = subprocess.run([sys.executable, "-m", f"jaxnerf.sweep.{report}", "--helpfull"],
+                         capture_output=True, text=True, cwd=REPO_ROOT, timeout=120)  # fmt: skip
+    assert f"experiments.{report} moved to jaxnerf.sweep.{report}" in old.stderr
+    assert old.returncode == new.returncode and "--sweep_dir" in new.stdout
+    assert old.stdout.replace("experiments", "jaxnerf.sweep") == new.stdout.replace(
+        "experiments", "jaxnerf.sweep"
+    )

@@ -1,6 +1,6 @@
 """The NeRF paper's published figures, transcribed: Table 1, Table 2 and the
 supplement's per-scene Tables 3-6, with the names of its datasets, scenes and Table 2
-rows. One source for every report that sets ours beside them (experiments/paper_table.py,
+rows. One source for every report that sets ours beside them (jaxnerf/sweep/paper_table.py,
 the sweep report).
 
 Source: Mildenhall et al., "NeRF: Representing Scenes as Neural Radiance Fields for

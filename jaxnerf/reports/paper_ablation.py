@@ -9,9 +9,9 @@ import dataclasses
 import pathlib
 from collections.abc import Sequence
 
-from experiments.paper_runs import RunRecord, cell_figures, scene_key
 from jaxnerf.reports import run_folders, seed_noise
 from jaxnerf.reports.paper_figures import ABLATION_ROWS, DIGITS, PAPER, SCENES
+from jaxnerf.reports.paper_runs import RunRecord, cell_figures, scene_key
 
 
 @dataclasses.dataclass(frozen=True)
