@@ -75,6 +75,9 @@ results_scene_mean.csv (and results.md) the mean over the scenes of each setting
 # The modules, each importing only those before it: axes (the swept values), base (the
 # base flagfile and scene), plan (runs, names, hashes), state (a run's files), locks (the
 # sweep's lease, run locks, CPU slots), child (a child process and its log), runner (the
-# Sweeper and the local backend), node and ray_backend (the Ray backend's two sides),
-# results and report (the tables and plots), cli (the flags and main; __main__ runs
-# it). Import from the module that defines a name; this docstring is --help's usage.
+# Sweeper and the local backend), node, ray_attempts, ray_connect and ray_backend (the
+# Ray backend: a task on its node, how an attempt went, joining or starting a cluster,
+# the driver), results and report (the tables and plots), cli (the flags and main;
+# __main__ runs it). paper_table and findings are the reports' own commands
+# (`python -m jaxnerf.sweep.paper_table`). Import from the module that defines a name;
+# this docstring is --help's usage.
