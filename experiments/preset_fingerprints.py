@@ -286,4 +286,4 @@ def main(argv: list[str]) -> None:
 
 if __name__ == "__main__":
     define_flags()
-    run_main(app.run, main)
+    app.run(lambda argv: run_main(main, argv))
