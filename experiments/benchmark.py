@@ -72,7 +72,8 @@ from jaxnerf import config as config_lib
 from jaxnerf import devices
 from jaxnerf.errors import run_main
 from jaxnerf.nerf import model, rays, reference
-from jaxnerf.nerf.samplers import hierarchical, sampler_for
+from jaxnerf.nerf.samplers import hierarchical
+from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.reports import run_folders
 from jaxnerf.runs import run_folder
 from jaxnerf.training import train_step

@@ -14,9 +14,9 @@ from experiments.benchmark_timing import (
     EXPERIMENTS,
 )
 from jaxnerf import config as config_lib
-from jaxnerf import devices
+from jaxnerf import config_flags, devices
 from jaxnerf.nerf import model
-from jaxnerf.nerf.samplers import sampler_for
+from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.runs import run_folder
 from jaxnerf.scenes import datasets
 from jaxnerf.training import ray_store, train_step
@@ -170,7 +170,7 @@ def time_paper_network_render(train_dir: str, repeats: int) -> dict:
     stop early). Every kept step is then evaluated, an upper bound on the work of a
     trained paper-size network on the same grid."""
     config, state = run_folder.restore_run(train_dir)
-    paper = config_lib.read_flagfile(EXPERIMENTS / "blender_paper.flags")
+    paper = config_flags.read_flagfile(EXPERIMENTS / "blender_paper.flags")
     names = ("net_depth", "net_width", "skip_layer", "net_width_viewdirs", "num_freqs_xyz")
     network = {name: paper[name] for name in (*names, "num_freqs_dir")}
     config = dataclasses.replace(config, mixed_precision=False, **network)

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxnerf import config as config_lib
+from jaxnerf import config_flags
 from jaxnerf.nerf import rays
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parent
@@ -72,7 +73,7 @@ def timed_with_peak(fn, repeats: int, flops: float, dtype) -> dict:
 
 
 def preset_config(name: str, batch_size: int) -> config_lib.Config:
-    values = config_lib.read_flagfile(EXPERIMENTS / f"{name}.flags")
+    values = config_flags.read_flagfile(EXPERIMENTS / f"{name}.flags")
     return dataclasses.replace(config_lib.Config(**values), batch_size=batch_size).for_compile()
 
 

@@ -26,10 +26,11 @@ import jax.numpy as jnp
 from absl import app, flags
 
 from jaxnerf import config as config_lib
+from jaxnerf import config_flags
 from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.nerf import model
 from jaxnerf.nerf.rays import Rays
-from jaxnerf.nerf.samplers import sampler_for
+from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.training import train_step
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parent
@@ -81,7 +82,7 @@ def _memory(compiled) -> ProgramMemory:
 
 def preset_config(name: str) -> config_lib.Config:
     """The preset as a GPU compiles it: one group of the whole batch."""
-    values = config_lib.read_flagfile(EXPERIMENTS / f"{name}.flags")
+    values = config_flags.read_flagfile(EXPERIMENTS / f"{name}.flags")
     config = config_lib.Config(**values).for_compile()
     if config.group_rays == 0:
         config = dataclasses.replace(config, group_rays=config.batch_size)

@@ -15,19 +15,23 @@ rays. Of each sweep preset (experiments/sweeps/*.flags): the folder name (swept 
 and config hash) of every run it plans, which decides what an existing sweep folder
 resumes; a sweep whose scenes are not on disk is recorded as such.
 
-The digests of the arithmetic depend on the CPU and jax (XLA compiles for the CPU it
-runs on), so the record keeps them per machine (CPU model, family and model, jax) and
-a check compares only those of its own machine; the config digests and the sweeps'
-run names are the same anywhere. tests/test_preset_fingerprints.py checks them.
+The digests of the arithmetic depend on the CPU, jax and XLA_FLAGS (XLA compiles for
+the CPU it runs on, at the level the flags set), so the record keeps them per machine
+(CPU model, family and model, jax, XLA_FLAGS: the test suite sets its own, recorded
+with `XLA_FLAGS="<tests/conftest.py's>" python -m experiments.preset_fingerprints
+--write`) and a check compares only those of its own machine; the config digests and
+the sweeps' run names are the same anywhere. tests/test_preset_fingerprints.py checks
+them.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
+import os
 import pathlib
+import re
 import subprocess
 import sys
 import tempfile
@@ -38,13 +42,12 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
-from jaxnerf import config as config_lib
-from jaxnerf import devices
+from jaxnerf import config_flags, devices
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.nerf import model
 from jaxnerf.nerf import rays as rays_lib
-from jaxnerf.scenes import builtin, datasets
+from jaxnerf.scenes import builtin, datasets, scene_options
 from jaxnerf.training import train_step
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -60,25 +63,29 @@ CHUNK = 64
 # Steps 0, 1, then two past the grids' warm-ups (at most 256 steps in the presets), on
 # a multiple of every --grid_update_every the presets set.
 STEPS = (0, 1, 1024, 1025)
-# The flags of a sweep flagfile that may come more than once.
-_REPEATED = ("grid", "variants", "set")
+# A run's line in the sweep's --dry_run listing: "  3/8 <folder name>  [to run]".
+_RUN_LINE = re.compile(r"^  \d+/\d+ \S+  \[")
 
 
 def machine_key() -> dict[str, str]:
-    """What the arithmetic's digests depend on besides the code."""
+    """What the arithmetic's digests depend on besides the code: the CPU, jax, and
+    XLA_FLAGS (the test suite's compile at another optimisation level)."""
     info = devices.machine()
+    # Each flag once, in order (pytest's workers add the suite's flags again).
+    xla_flags = " ".join(sorted(set(os.environ.get("XLA_FLAGS", "").split())))
     return {"cpu_model": info["cpu_model"], "cpu_generation": info["cpu_generation"],
-            "jax": info["jax"], "devices": ",".join(info["devices"])}  # fmt: skip
+            "jax": info["jax"], "devices": ",".join(info["devices"]),
+            "xla_flags": xla_flags}  # fmt: skip
 
 
 def preset_config(path: pathlib.Path) -> Config:
     """The preset's config as jaxnerf.train resolves it, less the scene's files: the
     --near/--far of NDC rays where the preset leaves them unset."""
-    values = config_lib.read_flagfile(path)
+    values = config_flags.read_flagfile(path)
     config = Config(**values)
     if config.use_ndc:
         config = dataclasses.replace(
-            config, **{k: v for k, v in config_lib.NDC_BOUNDS.items() if k not in values}
+            config, **{k: v for k, v in scene_options.NDC_BOUNDS.items() if k not in values}
         )
     return config.validate()
 
@@ -157,40 +164,24 @@ def config_digest(config: Config) -> str:
     return hashlib.sha256(config.to_json().encode()).hexdigest()
 
 
-def read_sweep_flagfile(path: pathlib.Path) -> dict[str, Any]:
-    """A sweep flagfile's flags: the repeated ones as lists, the others as text."""
-    values: dict[str, Any] = {name: [] for name in _REPEATED}
-    for raw in path.read_text().splitlines():
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        name, _, value = line.removeprefix("--").partition("=")
-        if name in _REPEATED:
-            values[name].append(value)
-        else:
-            values[name] = value
-    return values
-
-
-def sweep_runs(path: pathlib.Path) -> dict[str, Any]:
-    """The folder names of the runs the sweep preset plans, or why it plans none here.
-
-    Paths in the preset are read from the repository's root, as its commands run."""
-    from jaxnerf.sweep import plan as plan_lib
-
-    values = read_sweep_flagfile(path)
-    with tempfile.TemporaryDirectory() as folder, contextlib.chdir(REPO_ROOT):
-        try:
-            plan = plan_lib.prepare(
-                pathlib.Path(folder) / "sweep", base=values.get("base", ""),
-                grid=values["grid"], variants=values["variants"], sets=values["set"],
-                seeds=values.get("seeds", ""), data_dir=values.get("data_dir", ""),
-                eval_max_images=int(values.get("eval_max_images", 0)),
-                scenes=values.get("scenes", ""), scenes_dir=values.get("scenes_dir", ""),
-            )  # fmt: skip
-        except (ConfigError, OSError) as error:
-            return {"not_planned": str(error).split("\n")[0][:200]}
-    return {"runs": [run.name for run in plan.runs]}
+def sweep_runs(path: pathlib.Path, root: pathlib.Path = REPO_ROOT) -> dict[str, Any]:
+    """The folder names of the runs the sweep preset plans (`python -m jaxnerf.sweep
+    --dry_run`, from the repository's root as its commands run), or why it plans none.
+    root: the checkout whose jaxnerf plans it (the repository's root by default)."""
+    with tempfile.TemporaryDirectory() as folder:
+        done = subprocess.run(
+            [sys.executable, "-m", "jaxnerf.sweep", f"--flagfile={path}",
+             f"--sweep_dir={folder}/sweep", "--dry_run"],
+            capture_output=True, text=True, cwd=root, check=False,
+        )  # fmt: skip
+    if done.returncode != 0:
+        why = (done.stderr.strip().splitlines() or ["no message"])[-1]
+        # Paths as the preset gives them, wherever the checkout is.
+        why = why.removeprefix("jaxnerf: error: ")
+        why = why.replace(str(root) + "/", "").replace(str(root.parent) + "/", "../")
+        return {"not_planned": why[:200]}
+    runs = [line.split()[1] for line in done.stdout.splitlines() if _RUN_LINE.match(line)]
+    return {"runs": runs}
 
 
 def preset_paths() -> list[pathlib.Path]:

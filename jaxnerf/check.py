@@ -20,11 +20,11 @@ import dataclasses
 import numpy as np
 from absl import app
 
-from jaxnerf import config as config_lib
+from jaxnerf import config_flags
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.nerf import occupancy_grid as grid_lib
-from jaxnerf.nerf.samplers import sampler_for
+from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.scenes import capture_report, datasets, reading
 
 
@@ -189,9 +189,9 @@ def check_scene(config: Config) -> str:
 
 
 def main(argv: list[str]) -> None:
-    print(check_scene(config_lib.config_from_flags(bounds_reader_of=datasets.bounds_reader_of)))
+    print(check_scene(config_flags.config_from_flags(bounds_reader_of=datasets.bounds_reader_of)))
 
 
 if __name__ == "__main__":
-    config_lib.define_flags()
+    config_flags.define_flags()
     app.run(lambda argv: run_main(main, argv))

@@ -31,11 +31,10 @@ import jax
 import jax.numpy as jnp
 from absl import app, flags
 
-from jaxnerf import config as config_lib
-from jaxnerf import devices
+from jaxnerf import config_flags, devices
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
-from jaxnerf.nerf.samplers import sampler_for
+from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.runs import (
     attempt_fence,
     checkpoints,
@@ -59,7 +58,7 @@ def underlying_preset(data_dir: str, argv: Sequence[str]) -> dict | None:
     and the demo's values beneath it would mix two (the demo's occupancy settings under
     a hierarchical preset). absl expands --flagfile before parsing, so argv tells."""
     named_flagfile = any(arg.lstrip("-").startswith("flagfile") for arg in argv[1:])
-    return None if data_dir or named_flagfile else config_lib.DEMO_PRESET
+    return None if data_dir or named_flagfile else config_flags.demo_preset()
 
 
 def saved_run_config(train_dir: str, argv: Sequence[str]) -> dict | None:
@@ -84,7 +83,7 @@ def resolve_config() -> Config:
         )
     else:
         preset = underlying_preset(flags.FLAGS.data_dir, sys.argv)
-    config = config_lib.config_from_flags(preset, bounds_reader_of=datasets.bounds_reader_of)
+    config = config_flags.config_from_flags(preset, bounds_reader_of=datasets.bounds_reader_of)
     devices.initialize(config)
     devices.quiet_unless_main_process()
     if jax.process_count() > 1 and not config.train_dir:
@@ -218,7 +217,7 @@ def _live_viewer(config: Config, split):
 
 
 def define_flags() -> None:
-    config_lib.define_flags()
+    config_flags.define_flags()
 
 
 def evaluate_at_end(config: Config, state: train_step.TrainState) -> dict:

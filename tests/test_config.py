@@ -3,17 +3,21 @@ import dataclasses
 import pytest
 
 from jaxnerf import config as config_lib
+from jaxnerf import config_flags, option_rules
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 from jaxnerf.nerf import occupancy_grid as grid_lib
-from jaxnerf.nerf import samplers
+from jaxnerf.nerf.samplers import registry as samplers
 from tests.conftest import REPO_ROOT
 
 
-def test_demo_flagfile_matches_the_built_in_preset():
-    assert config_lib.read_flagfile(REPO_ROOT / "experiments" / "demo.flags") == (
-        config_lib.DEMO_PRESET
-    )
+def test_demo_flagfile_is_the_preset_the_package_ships():
+    # The one preset written once: experiments/demo.flags, beside the other presets, is
+    # the file the package ships (what `python -m jaxnerf.train` runs with no flags).
+    shipped = config_flags.DEMO_FLAGFILE
+    assert (REPO_ROOT / "experiments" / "demo.flags").read_bytes() == shipped.read_bytes()
+    assert config_flags.demo_preset() == config_flags.read_flagfile(shipped)
+    assert config_flags.demo_preset()["sampler"] == "occupancy"
 
 
 PRESETS = sorted(p.stem for p in (REPO_ROOT / "experiments").glob("*.flags"))
@@ -27,12 +31,12 @@ def test_the_presets_are_all_found():
 
 @pytest.mark.parametrize("name", PRESETS)
 def test_presets_are_valid_configs(name):
-    values = config_lib.read_flagfile(REPO_ROOT / "experiments" / f"{name}.flags")
+    values = config_flags.read_flagfile(REPO_ROOT / "experiments" / f"{name}.flags")
     Config(**values).validate()
 
 
 def test_paper_preset_is_the_paper():
-    cfg = Config(**config_lib.read_flagfile(REPO_ROOT / "experiments" / "blender_paper.flags"))
+    cfg = Config(**config_flags.read_flagfile(REPO_ROOT / "experiments" / "blender_paper.flags"))
     assert (cfg.num_coarse_samples, cfg.num_fine_samples, cfg.batch_size) == (64, 128, 4096)
     assert (cfg.net_depth, cfg.net_width, cfg.num_freqs_xyz, cfg.num_freqs_dir) == (8, 256, 10, 4)
     assert (cfg.lr_init, cfg.lr_final) == (5e-4, 5e-6)
@@ -125,7 +129,7 @@ def test_every_field_declares_its_help_and_rules():
     for field in config_lib.config_fields():
         assert set(field.metadata) == {"help", "minimum", *_RULES}, field.name
         assert isinstance(field.metadata["help"], str) and field.metadata["help"].strip()
-        assert field.metadata["resume"] in config_lib.RESUME_RULES, field.name
+        assert field.metadata["resume"] in option_rules.RESUME_RULES, field.name
         for rule in _RULES[1:]:
             assert isinstance(field.metadata[rule], bool), (field.name, rule)
         assert field.metadata["minimum"] in (None, 0, 1), field.name
@@ -202,13 +206,13 @@ def test_every_integer_field_has_a_minimum_or_its_own_check():
 def test_the_demo_preset_lies_beneath_the_bare_command_only():
     from jaxnerf import train
 
-    demo = config_lib.DEMO_PRESET
+    demo = config_flags.demo_preset()
     assert train.underlying_preset("", ["train"]) == demo
     assert train.underlying_preset("", ["train", "--max_steps=5"]) == demo
     assert train.underlying_preset("", ["train", "--flagfile=experiments/demo.flags"]) is None
     assert train.underlying_preset("", ["train", "-flagfile", "x.flags"]) is None
     assert train.underlying_preset("runs/scene", ["train"]) is None
     # What it keeps apart: a hierarchical preset over the demo's occupancy settings.
-    hierarchical = config_lib.read_flagfile(REPO_ROOT / "experiments" / "demo_hierarchical.flags")
+    hierarchical = config_flags.read_flagfile(REPO_ROOT / "experiments" / "demo_hierarchical.flags")
     with pytest.raises(ConfigError, match="random_background"):
         Config(**{**demo, **hierarchical}).validate()

@@ -13,7 +13,8 @@ import numpy as np
 from jaxnerf.config import Config
 from jaxnerf.nerf import contraction, field_queries, ray_marching
 from jaxnerf.nerf.rays import Rays, unit_vectors
-from jaxnerf.nerf.samplers import occupancy, sampler_for
+from jaxnerf.nerf.samplers import occupancy
+from jaxnerf.nerf.samplers.registry import sampler_for
 from tests.conftest import train_on_a_grey_world
 
 CONFIG = Config(

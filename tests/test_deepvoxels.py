@@ -11,7 +11,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from jaxnerf import config as config_lib
+from jaxnerf import config_flags
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, DataError
 from jaxnerf.scenes import blender_reader, builtin, datasets, deepvoxels_reader, reading
@@ -66,7 +66,7 @@ def test_near_far_are_the_mean_camera_distance_minus_and_plus_one(twins, tmp_pat
     assert [datasets.bounds_reader_of(name) for name in ("blender", "llff")] == [None, None]
     # The config takes the bounds the user left unset from the scene, and keeps a given one.
     given_far = Config(dataset="deepvoxels", data_dir=str(dv_dir), far=9.0)
-    config = config_lib.with_default_bounds(given_far, {"far"}, datasets.bounds_reader_of)
+    config = config_flags.with_default_bounds(given_far, {"far"}, datasets.bounds_reader_of)
     assert (config.near, config.far) == (pytest.approx(radius - 1), 9.0)
     for split in reading.SPLITS:
         bounds = deepvoxels_reader.load_deepvoxels(dv_dir, split).bounds

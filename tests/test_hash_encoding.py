@@ -18,7 +18,8 @@ import pytest
 from jaxnerf import mesh as mesh_app
 from jaxnerf import train as train_lib
 from jaxnerf.export import surfaces
-from jaxnerf.nerf import field_queries, hash_encoding, model, networks, samplers
+from jaxnerf.nerf import field_queries, hash_encoding, model, networks
+from jaxnerf.nerf.samplers import registry as samplers
 from jaxnerf.runs import checkpoints, evaluation, run_folder
 from jaxnerf.scenes import builtin, datasets
 from jaxnerf.training import train_step

@@ -6,8 +6,10 @@ in experiments/. (Cheap: the files are parsed once, nothing is imported.)"""
 import ast
 import functools
 import pathlib
+import subprocess
+import sys
 
-from jaxnerf import config as config_lib
+from jaxnerf.nerf.samplers import sampler_options
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 # The command-line apps; the sweep package counts as one app.
@@ -42,15 +44,20 @@ LAYERS = {
     "jaxnerf.viewer": {"jaxnerf.errors", "jaxnerf.config", "jaxnerf.devices", "jaxnerf.nerf",
                        "jaxnerf.scenes", "jaxnerf.export"},
 }  # fmt: skip
+# The config's own modules beside config.py, and each layer's options module (the
+# fields it reads, declared beside its code): all of them the config's part, below
+# every layer, whatever folder they sit in.
+CONFIG_MODULES = {"jaxnerf.option_rules", "jaxnerf.config_flags",
+                  "jaxnerf.nerf.samplers.sampler_kind"}  # fmt: skip
+# What an options module may import: the errors, the rules and the other options.
+OPTIONS_MAY_IMPORT = {"jaxnerf.errors", "jaxnerf.option_rules",
+                      "jaxnerf.nerf.samplers.sampler_kind"}  # fmt: skip
 # Where files are read: the scene readers and a run's folder.
 FILE_READERS = ("jaxnerf.scenes", "jaxnerf.runs")
 MAX_FUNCTION_LINES = 80
 MAX_MODULE_LINES = 500
 # Modules allowed past MAX_MODULE_LINES, each for what makes it long.
-LONG_MODULES = {
-    # Declarations more than code: each field's default, help text and rules.
-    "jaxnerf.config": "the Config fields' declarations",
-}
+LONG_MODULES: dict[str, str] = {}
 
 
 def _module_name(path: pathlib.Path) -> str:
@@ -106,8 +113,34 @@ def test_no_import_circles():
     assert not circles, f"modules on an import circle: {circles}"
 
 
+def _is_options(module: str) -> bool:
+    return module.startswith("jaxnerf.") and module.endswith("_options")
+
+
 def _part_of(module: str) -> str | None:
+    if module in CONFIG_MODULES or _is_options(module):
+        return "jaxnerf.config"
     return next((p for p in LAYERS if module == p or module.startswith(p + ".")), None)
+
+
+def test_an_options_module_imports_only_the_rules_and_other_options():
+    """So that the config is built before any layer's code (and jax) is imported."""
+    graph = _graph()
+    options = [m for m in graph if _is_options(m)]
+    assert len(options) >= 10, options
+    wrong = {m: sorted(d for d in graph[m] if d not in OPTIONS_MAY_IMPORT and not _is_options(d)
+                       and not any(m2.startswith(d + ".") for m2 in options))
+             for m in options}  # fmt: skip
+    assert not any(wrong.values()), wrong
+
+
+def test_building_the_config_imports_no_jax():
+    done = subprocess.run(
+        [sys.executable, "-c", "import sys, jaxnerf.config_flags; "
+         "print(sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'flax', 'numpy')))"],
+        capture_output=True, text=True, check=True, cwd=REPO,
+    )  # fmt: skip
+    assert done.stdout.strip() == "[]", done.stdout
 
 
 def test_every_module_of_the_package_is_an_app_or_in_a_layer():
@@ -120,7 +153,9 @@ def test_each_part_imports_only_the_layers_below_it():
         (module, dep)
         for module, deps in _graph().items()
         if _part_of(module)
-        for dep in deps - {"jaxnerf"}  # `from jaxnerf import config` imports jaxnerf.config.
+        # `from jaxnerf import config` imports jaxnerf.config (the package is no import).
+        for dep in deps
+        if not any(other.startswith(dep + ".") for other in deps)
         if _part_of(dep) != _part_of(module) and _part_of(dep) not in LAYERS[_part_of(module)]
     ]
     assert not crossings, crossings
@@ -129,7 +164,8 @@ def test_each_part_imports_only_the_layers_below_it():
 def test_the_model_reaches_no_file_reader():
     graph = _graph()
     for module in [m for m in graph if m.startswith("jaxnerf.nerf")] + ["jaxnerf.devices"]:
-        reached = {m for m in _closure(graph, module) if m.startswith(FILE_READERS)}
+        reached = {m for m in _closure(graph, module)
+                   if m.startswith(FILE_READERS) and _part_of(m) != "jaxnerf.config"}  # fmt: skip
         assert not reached, (module, sorted(reached))
 
 
@@ -175,13 +211,13 @@ def test_the_architecture_page_names_every_module_of_the_package():
 
 
 # The one module that maps a sampler's name to its implementation.
-SAMPLER_REGISTRY = "jaxnerf.nerf.samplers"
+SAMPLER_REGISTRY = "jaxnerf.nerf.samplers.registry"
 
 
 def _sampler_name_tests(tree: ast.Module) -> list[int]:
     """Lines comparing something named *sampler with a string, or a string naming a
     sampler with anything (== != in, not in)."""
-    names = set(config_lib.SAMPLER_NAMES)
+    names = set(tuple(sampler_options.KINDS))
     lines = []
     for node in ast.walk(tree):
         if not isinstance(node, ast.Compare):
@@ -208,12 +244,24 @@ def test_no_code_outside_the_registry_tests_which_sampler_a_config_names():
     assert not found, f"sampler names tested outside {SAMPLER_REGISTRY}: {found}"
 
 
-def test_every_sampler_name_has_its_implementation():
-    from jaxnerf.nerf import samplers
+def test_the_reports_and_the_viewer_know_every_sampler_by_its_kind():
+    from jaxnerf.reports import sample_budgets
+    from jaxnerf.viewer import sampler_controls
 
-    assert tuple(samplers.SAMPLERS) == config_lib.SAMPLER_NAMES
-    for name, sampler in samplers.SAMPLERS.items():
-        assert sampler.name == name and set(sampler.sums) >= {"acc_min", "acc_max"}
+    kinds = set(sampler_options.KINDS.values())
+    assert set(sample_budgets.BUDGETS) == kinds and set(sampler_controls.CONTROLS) == kinds
+    assert [k.name for k, b in sample_budgets.BUDGETS.items() if b.in_the_paper] == [
+        "hierarchical"
+    ]
+
+
+def test_every_sampler_name_has_its_implementation():
+    from jaxnerf.nerf.samplers import registry
+
+    assert tuple(registry.SAMPLERS) == tuple(sampler_options.KINDS)
+    for name, sampler in registry.SAMPLERS.items():
+        assert sampler.kind is sampler_options.KINDS[name] and sampler.name == name
+        assert set(sampler.sums) >= {"acc_min", "acc_max"}
 
 
 def test_nothing_in_the_package_imports_the_experiments():

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from jaxnerf.config import Config
-from jaxnerf.nerf import encoding, model, networks, rays, reference, samplers
+from jaxnerf.nerf import encoding, model, networks, rays, reference
 from jaxnerf.nerf.samplers import hierarchical
+from jaxnerf.nerf.samplers import registry as samplers
 
 # Compiled as one program: op by op, the forward pass compiles dozens of tiny ones.
 render_rays = jax.jit(hierarchical.render_rays, static_argnames="config")

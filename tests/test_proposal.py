@@ -13,7 +13,8 @@ from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 from jaxnerf.nerf import contraction, model
 from jaxnerf.nerf.rays import Rays, unit_vectors
-from jaxnerf.nerf.samplers import proposal, sampler_for
+from jaxnerf.nerf.samplers import proposal
+from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.training import train_step
 from tests.conftest import train_on_a_grey_world
 

@@ -10,7 +10,8 @@ import pytest
 from jaxnerf import devices
 from jaxnerf.config import Config
 from jaxnerf.nerf import grouping, model, rays, reference
-from jaxnerf.nerf.samplers import hierarchical, sampler_for
+from jaxnerf.nerf.samplers import hierarchical
+from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.training import train_step
 
 

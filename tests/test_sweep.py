@@ -22,6 +22,7 @@ import types
 import pytest
 
 from jaxnerf import config as config_lib
+from jaxnerf import config_flags
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 from jaxnerf.scenes import builtin as scene
@@ -287,7 +288,7 @@ def test_without_base_or_data_dir_the_demo_preset_applies(tmp_path, monkeypatch)
         scene, "builtin_scene_dir", lambda: _fake_scene(tmp_path / "builtin_v1_seed0_size64")
     )
     (run,) = prepare(tmp_path / "s").runs
-    for name, value in config_lib.DEMO_PRESET.items():
+    for name, value in config_flags.demo_preset().items():
         if name != "eval_at_end":
             assert getattr(run.config, name) == value, name
     # The sweep sets the evaluation: its --eval_max_images, at the end of training.

@@ -16,7 +16,7 @@ from jaxnerf.config import Config
 from jaxnerf.nerf import grouping
 from jaxnerf.nerf.networks import Params
 from jaxnerf.nerf.rays import Rays
-from jaxnerf.nerf.samplers import sampler_for
+from jaxnerf.nerf.samplers.registry import sampler_for
 
 
 @flax.struct.dataclass

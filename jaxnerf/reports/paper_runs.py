@@ -11,8 +11,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from jaxnerf.errors import ConfigError
-from jaxnerf.nerf.samplers import sampler_named
-from jaxnerf.reports import run_folders
+from jaxnerf.reports import run_folders, sample_budgets
 from jaxnerf.reports.paper_figures import _SCENE_ALIASES, ABLATION_ROWS, SCENES, Figures
 
 
@@ -42,7 +41,8 @@ def ablation_row(config: dict[str, Any]) -> str | None:
     c = {**run_folders.config_defaults(), **config}
     # The paper's rows are of its sampler and its encodings (a hash-encoded run is none).
     encodings = (c["encoding"], c["viewdir_encoding"])
-    if not sampler_named(c["sampler"]).in_the_paper or encodings != ("positional", "positional"):
+    paper_sampler = sample_budgets.budget_of(c["sampler"]).in_the_paper
+    if not paper_sampler or encodings != ("positional", "positional"):
         return None
     pe, vd, h = c["num_freqs_xyz"] > 0, c["use_viewdirs"], c["num_fine_samples"] > 0
     images, freqs = c.get("num_train_images", 0), c["num_freqs_xyz"]

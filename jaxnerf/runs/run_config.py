@@ -10,7 +10,7 @@ from jaxnerf import config as config_lib
 from jaxnerf import devices
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
-from jaxnerf.nerf.samplers import sampler_for
+from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.runs import attempt_fence
 
 
@@ -22,7 +22,7 @@ def config_changes(saved: Config, config: Config) -> list[str]:
     """The names of the fields in which `config` differs from a run's saved config.
 
     The fields of config_lib.NOT_COMPARED_ON_RESUME are left out (the run folder, a
-    permission of one command, the process and viewer flags: jaxnerf/config.py says
+    permission of one command, the process and viewer flags: the options modules say
     why at each); data_dir counts as changed only when it resolves to another folder.
     """
     changed = []

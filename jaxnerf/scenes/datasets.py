@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from jaxnerf.config import BoundsReader, Config
+from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 from jaxnerf.nerf import occupancy_grid as grid_lib
 from jaxnerf.nerf import rays as rays_lib
@@ -22,6 +22,7 @@ from jaxnerf.scenes.deepvoxels_reader import (
 )
 from jaxnerf.scenes.llff_reader import capture_size, count_llff, load_llff
 from jaxnerf.scenes.reading import SceneSplit, evenly_spaced
+from jaxnerf.scenes.scene_options import BoundsReader
 
 
 def bounds_reader_of(dataset: str) -> BoundsReader | None:

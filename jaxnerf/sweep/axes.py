@@ -56,7 +56,7 @@ def check_field(name: str, flag: str) -> None:
         hint = f" (did you mean {close[0]}?)" if close else ""
         raise ConfigError(
             f"{flag}: unknown config field {name!r}{hint}; the fields are those of "
-            "Config in jaxnerf/config.py."
+            "Config (python -m jaxnerf.train --helpfull lists them)."
         )
 
 

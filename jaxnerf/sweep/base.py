@@ -11,7 +11,7 @@ import os
 import pathlib
 from typing import Any
 
-from jaxnerf import config as config_lib
+from jaxnerf import config_flags
 from jaxnerf.errors import ConfigError
 
 # Files each dataset format's scene folder holds, for a quick check before any run.
@@ -32,7 +32,7 @@ def read_base(path: str) -> dict[str, Any]:
             "run sweeps from the repository root)."
         )
     try:
-        return config_lib.read_flagfile(path)
+        return config_flags.read_flagfile(path)
     except ValueError as e:
         raise ConfigError(f"--base={path}: bad value ({e}).") from None
     except ConfigError as e:

@@ -35,8 +35,7 @@ from typing import Any
 from absl import app, flags
 
 from jaxnerf.errors import ConfigError, run_main
-from jaxnerf.nerf.samplers import sampler_named
-from jaxnerf.reports import run_folders, seed_noise
+from jaxnerf.reports import run_folders, sample_budgets, seed_noise
 
 _TIMED_ROWS = {"complete": "complete model", "no_pe": "no positional encoding"}
 
@@ -148,8 +147,8 @@ def axes(runs: Sequence[Run]) -> dict[str, list[Point]]:
     complete = _complete(runs)
     reference_setting = complete[0].setting
     reference = seed_noise.spread([r.psnr for r in complete])
-    sampler = sampler_named(reference_setting["sampler"])
-    sample_fields = sampler.budget_fields
+    budget = sample_budgets.budget_of(reference_setting["sampler"])
+    sample_fields = budget.fields
     out: dict[str, list[Point]] = {"L": [], "samples": []}
     for group in _groups(runs).values():
         changed = _changed(group[0].setting, reference_setting)
@@ -159,7 +158,7 @@ def axes(runs: Sequence[Run]) -> dict[str, list[Point]]:
             out["L"].append(_point(x, f"L={x}", group, None if is_complete else reference))
         if is_complete or (changed and changed <= sample_fields):
             measured = [r.samples_per_ray for r in group if r.samples_per_ray is not None]
-            x, name = sampler.budget_point(
+            x, name = budget.point(
                 group[0].setting, statistics.fmean(measured) if measured else None
             )
             out["samples"].append(_point(x, name, group, None if is_complete else reference))

@@ -50,8 +50,7 @@ from typing import Any
 from absl import app, flags
 
 from jaxnerf.errors import ConfigError, run_main
-from jaxnerf.nerf.samplers import sampler_named
-from jaxnerf.reports import run_folders
+from jaxnerf.reports import run_folders, sample_budgets
 from jaxnerf.reports.paper_ablation import ablation_markdown, ablation_tables, write_ablation_csv
 from jaxnerf.reports.paper_figures import (
     ABLATION_ROWS,
@@ -249,7 +248,7 @@ def _describe(r: RunRecord) -> list[str]:
             f"2^{c['hash_log2_table_size']} rows, {c['hash_coarsest_resolution']}-"
             f"{c['hash_finest_resolution']} cells"
         )
-    samples = sampler_named(c["sampler"]).budget_text(c)
+    samples = sample_budgets.budget_of(c["sampler"]).text(c)
     metrics = (
         ["-", "-", "-"]
         if r.metrics is None

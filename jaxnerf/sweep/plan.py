@@ -19,9 +19,11 @@ from collections.abc import Sequence
 from typing import Any
 
 from jaxnerf import config as config_lib
+from jaxnerf import config_flags
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, DataError
 from jaxnerf.scenes import datasets as datasets_lib
+from jaxnerf.scenes import scene_options
 from jaxnerf.sweep.axes import Axis, Point, parse_grid, parse_seeds, parse_sets, parse_variants
 from jaxnerf.sweep.base import (
     check_scene,
@@ -205,7 +207,7 @@ def _run_config(
     combo: tuple[Point, ...],
     seed: int,
     common: dict[str, Any],
-    bounds_reader_of: config_lib.BoundsReaderOf,
+    bounds_reader_of: scene_options.BoundsReaderOf,
 ) -> tuple[str, Config]:
     """One run's description and validated config, its train_dir not yet set.
 
@@ -220,7 +222,7 @@ def _run_config(
     values["seed"] = seed
     description = ",".join([p.name_part for p in combo] + [f"seed={seed}"])
     try:
-        config = config_lib.with_default_bounds(Config(**values), set(values), bounds_reader_of)
+        config = config_flags.with_default_bounds(Config(**values), set(values), bounds_reader_of)
         config = config.validate()
     except (ConfigError, DataError) as e:
         raise ConfigError(f"Run {description}: {e}") from None
@@ -238,11 +240,11 @@ def _plan_runs(
     seed_list: Sequence[int],
     common: dict[str, Any],
     root: pathlib.Path,
-    bounds_reader_of: config_lib.BoundsReaderOf,
+    bounds_reader_of: scene_options.BoundsReaderOf,
 ) -> list[Run]:
     """Every run, each point of the axes' product times each seed, in its folder in root.
 
-    bounds_reader_of: as for config_lib.with_default_bounds (datasets_lib.bounds_reader_of),
+    bounds_reader_of: as for config_flags.with_default_bounds (datasets_lib.bounds_reader_of),
       or _no_scene_yet before the scenes are checked.
     Raises ConfigError when two runs would have the same config (the same hash).
     """
@@ -334,7 +336,7 @@ def prepare(
     data_dir = data_dir or ("" if many else base_values.get("data_dir", ""))
     if not base and not data_dir and not many:
         # As jaxnerf.train does: the built-in scene comes with the demo preset.
-        base_values = dict(config_lib.DEMO_PRESET)
+        base_values = dict(config_flags.demo_preset())
     scene_dir = None if many else resolve_data_dir(data_dir)
     _check_sets_unswept(set_values, axes)
 

@@ -17,8 +17,8 @@ from jaxnerf.config import Config
 from jaxnerf.metrics.image_quality import mse_to_psnr
 from jaxnerf.nerf import grouping, model
 from jaxnerf.nerf import rays as rays_lib
-from jaxnerf.nerf.samplers import sampler_for
 from jaxnerf.nerf.samplers.base import combine_sums, zero_sums
+from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.training import ray_store
 
 

@@ -39,9 +39,8 @@ from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 from jaxnerf.export.images import to_uint8
 from jaxnerf.nerf import model
-from jaxnerf.nerf.samplers import sampler_for
 from jaxnerf.scenes import reading
-from jaxnerf.viewer import browser_camera
+from jaxnerf.viewer import browser_camera, sampler_controls
 from jaxnerf.viewer.browser_camera import Intrinsics, ViewCamera
 from jaxnerf.viewer.frame_schedule import FrameKind, FrameSchedule, TabView
 from jaxnerf.viewer.frames import (
@@ -285,7 +284,7 @@ class Viewer:
         )  # fmt: skip
         mode.on_update(lambda _: self._change(mode=mode.value))
         rows.on_update(lambda _: self._change(rows=int(rows.value)))
-        choices = sampler_for(self.config).render_time_fields(self.config)
+        choices = sampler_controls.controls_for(self.config).render_time_fields(self.config)
         with gui.add_folder("Sampler"):
             for field, (label, values) in choices.items():
                 trained = getattr(self.config, field)
@@ -322,10 +321,10 @@ class Viewer:
 
     def render_config(self, settings: Settings) -> Config:
         """The run's config with the panel's sampler overrides, as the sampler renders a
-        free camera (Sampler.view_config: the occupancy sampler's steps outside NDC are
+        free camera (sampler_controls: the occupancy sampler's steps outside NDC are
         bounded by the grid's box, not by --near and --far)."""
         config = dataclasses.replace(self.config, **dict(settings.sampler))
-        config = sampler_for(config).view_config(config)
+        config = sampler_controls.controls_for(config).view_config(config)
         return config.validate() if settings.sampler else config
 
     # Tabs and their cameras.

@@ -1,36 +1,7 @@
-"""The samplers behind one interface (base.Sampler), and the one place that maps a
-sampler's name (--sampler) to its implementation.
+"""The samplers behind one interface (base.Sampler): hierarchical, occupancy, proposal,
+each with its options module (*_options.py, the fields of Config it reads, and its
+kind); registry.py maps --sampler's value to its implementation.
 
-Adding a sampler is one module beside these and its name in SAMPLERS (and in
-config.SAMPLER_NAMES, which --sampler is checked against)."""
-
-from __future__ import annotations
-
-import jax
-
-from jaxnerf.config import Config
-from jaxnerf.nerf.networks import Params
-from jaxnerf.nerf.samplers.base import Sampler
-from jaxnerf.nerf.samplers.hierarchical import HIERARCHICAL
-from jaxnerf.nerf.samplers.occupancy import OCCUPANCY
-from jaxnerf.nerf.samplers.proposal import PROPOSAL
-
-SAMPLERS: dict[str, Sampler] = {
-    sampler.name: sampler for sampler in (HIERARCHICAL, OCCUPANCY, PROPOSAL)
-}
-
-
-def sampler_named(name: str) -> Sampler:
-    """The implementation of --sampler=name (config.validate has checked the name)."""
-    return SAMPLERS[name]
-
-
-def sampler_for(config: Config) -> Sampler:
-    """The implementation of config.sampler."""
-    return sampler_named(config.sampler)
-
-
-def init_params(key: jax.Array, config: Config) -> Params:
-    """The parameters at step 0 of config's sampler: {"coarse", "fine"} (no "fine"
-    without fine samples) for the hierarchical one, {"field"} for the occupancy one."""
-    return sampler_for(config).init_params(key, config)
+Nothing is imported here: the options modules are read when the config is built,
+before any sampler's code (and jax) is.
+"""

@@ -22,6 +22,7 @@ from jaxnerf.config import Config
 from jaxnerf.nerf import encoding, grouping, networks
 from jaxnerf.nerf.networks import Params
 from jaxnerf.nerf.rays import Rays
+from jaxnerf.nerf.samplers.sampler_kind import SamplerKind
 
 # Bytes each ray of a render chunk holds whatever the grouping: its inputs, its outputs
 # and their host copies.
@@ -57,11 +58,12 @@ class Sampler:
     """The base of the samplers (hierarchical.py, occupancy.py): defaults that the
     implementations override where they differ."""
 
-    name: str = ""
+    # Its name and what it can do, declared in its options module (*_options.py) for
+    # the config's checks.
+    kind: SamplerKind = SamplerKind("", composites_random_background=False,
+                                    contracts_space=False)  # fmt: skip
     # The names of group_loss's statistics, in the order they accumulate.
     sums: tuple[str, ...] = ()
-    # Config fields that set how many samples a ray gets (a sweep's sample-budget axis).
-    budget_fields: frozenset[str] = frozenset()
     # Whether --group_rays changes what is trained (each group has its own budget), and
     # so may not change when a run resumes.
     grouping_changes_training: bool = False
@@ -69,11 +71,14 @@ class Sampler:
     covers_grid_box: bool = False
     # The ways it packs a batch's samples (--compaction), where it has a choice.
     compactions: tuple[str, ...] = ()
-    # Whether it is the paper's own sampler (whose rows the paper's tables hold).
-    in_the_paper: bool = False
     # Samples per render group on a CPU (when --group_rays is 0): the training groups'
     # by default.
     cpu_render_samples_per_group: int = grouping.CPU_SAMPLES_PER_GROUP
+
+    @property
+    def name(self) -> str:
+        """--sampler's value for it."""
+        return self.kind.name
 
     # Parameters and state.
 
@@ -190,26 +195,6 @@ class Sampler:
             return image["samples"]
         return np.full(image["acc"].shape, self.samples_per_ray(config), np.int32)
 
-    def budget_point(self, values: dict, measured: float | None) -> tuple[float, str]:
-        """A run's place on a sample-budget axis: (evaluations per ray, its label), from
-        its config's values and the evaluations its evaluation measured (or None)."""
-        raise NotImplementedError
-
-    def budget_text(self, values: dict) -> str:
-        """A config's sample budget in a few characters, for tables."""
-        raise NotImplementedError
-
     def step_evaluations_per_ray(self, stats: dict, config: Config) -> float:
         """Network evaluations per ray of a train step, from its statistics."""
         return float(stats["samples_per_ray"])
-
-    # What the apps ask.
-
-    def render_time_fields(self, config: Config) -> dict[str, tuple[str, list[int]]]:
-        """Fields a viewer may change at render time without retraining: field ->
-        (label, values), the trained value among them."""
-        return {}
-
-    def view_config(self, config: Config) -> Config:
-        """The config a free camera renders with (e.g. bounds for cameras far away)."""
-        return config

@@ -14,6 +14,7 @@ from jaxnerf.config import Config
 from jaxnerf.nerf import networks, sampling, volume_rendering
 from jaxnerf.nerf.networks import Params, make_mlp, point_inputs, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
+from jaxnerf.nerf.samplers import hierarchical_options
 from jaxnerf.nerf.samplers.base import Sampler
 
 
@@ -107,10 +108,8 @@ def render_rays(
 
 
 class Hierarchical(Sampler):
-    name = "hierarchical"
+    kind = hierarchical_options.KIND
     sums = ("loss", "sq_coarse", "sq_fine", "acc_sum", "acc_min", "acc_max")
-    budget_fields = frozenset({"num_coarse_samples", "num_fine_samples"})
-    in_the_paper = True
 
     def network_names(self, config: Config) -> tuple[str, ...]:
         return ("coarse", "fine") if config.num_fine_samples > 0 else ("coarse",)
@@ -127,13 +126,6 @@ class Hierarchical(Sampler):
 
     def evaluations_per_ray(self, image: dict[str, np.ndarray], config: Config) -> np.ndarray:
         return np.full(image["acc"].shape, self._evaluations(config), np.int32)
-
-    def budget_point(self, values: dict, measured: float | None) -> tuple[float, str]:
-        coarse, fine = values["num_coarse_samples"], values["num_fine_samples"]
-        return coarse + fine, f"{coarse} + {fine}"
-
-    def budget_text(self, values: dict) -> str:
-        return f"{values['num_coarse_samples']}+{values['num_fine_samples']}"
 
     def step_evaluations_per_ray(self, stats: dict, config: Config) -> float:
         return float(self._evaluations(config))
@@ -180,14 +172,6 @@ class Hierarchical(Sampler):
                     "acc": result.acc}  # fmt: skip
 
         return self.render_in_groups(render_group, rays, config, mesh)
-
-    def render_time_fields(self, config: Config) -> dict[str, tuple[str, list[int]]]:
-        coarse = sorted({config.num_coarse_samples, 16, 32, 64, 128})
-        choices = {"num_coarse_samples": ("Coarse samples", coarse)}
-        if config.num_fine_samples > 0:  # 0 shows the coarse network alone.
-            fine = sorted({config.num_fine_samples, 0, 32, 64, 128, 256})
-            choices["num_fine_samples"] = ("Fine samples", fine)
-        return choices
 
 
 HIERARCHICAL = Hierarchical()

@@ -5,8 +5,6 @@ updated from the network's density on a schedule."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh
@@ -16,10 +14,8 @@ from jaxnerf.nerf import contraction, field_queries, ray_marching
 from jaxnerf.nerf import occupancy_grid as grid_lib
 from jaxnerf.nerf.networks import Params, make_mlp, point_inputs, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
+from jaxnerf.nerf.samplers import occupancy_options
 from jaxnerf.nerf.samplers.base import RAY_IO_BYTES, Sampler, render_sample_bytes
-
-# How far a free camera's rays reach (the viewer): the grid's box bounds them anyway.
-VIEW_FAR = 1e4
 
 
 def _packed_points(
@@ -131,13 +127,9 @@ def updated_grid(
 
 
 class Occupancy(Sampler):
-    name = "occupancy"
+    kind = occupancy_options.KIND
     sums = ("squared_error", "num_fit", "acc_sum", "acc_min", "acc_max", "num_samples",
             "num_empty")  # fmt: skip
-    budget_fields = frozenset({
-        "march_steps", "samples_per_ray", "max_samples_per_ray", "render_max_samples_per_ray",
-        "train_piece_samples",
-    })  # fmt: skip
     # Each group of rays has its share of the sample budget: grouping decides which
     # rays fit, so it changes what is trained.
     grouping_changes_training = True
@@ -228,13 +220,6 @@ class Occupancy(Sampler):
         }
         return mse, stats, grads
 
-    def budget_point(self, values: dict, measured: float | None) -> tuple[float, str]:
-        x = measured if measured is not None else float(values["samples_per_ray"])
-        return x, f"{values['march_steps']} steps, budget {values['samples_per_ray']}/ray"
-
-    def budget_text(self, values: dict) -> str:
-        return f"{values['march_steps']} steps, {values['samples_per_ray']}/ray"
-
     def render_chunk(
         self, params: Params, state: grid_lib.OccupancyGrid, rays: Rays, config: Config,
         mesh: Mesh | None,
@@ -252,19 +237,6 @@ class Occupancy(Sampler):
         rounds = ray_marching.RENDER_ROUND_SAMPLES * render_sample_bytes(config)
         per_ray = 24 * ray_marching.num_march_steps(config) + RAY_IO_BYTES
         return num_devices, (budget - rounds) // per_ray
-
-    def render_time_fields(self, config: Config) -> dict[str, tuple[str, list[int]]]:
-        steps = sorted({config.march_steps, 128, 256, 512, 1024})
-        return {"march_steps": ("March steps", steps)}
-
-    def view_config(self, config: Config) -> Config:
-        """Outside NDC its steps are bounded by the grid's box (as nerfstudio's box
-        collider bounds rays), so a camera farther away than --far, or nearer than
-        --near, still sees the whole scene. With scene contraction its steps already
-        reach --background_far."""
-        if config.use_ndc or config.scene_contraction:
-            return config
-        return dataclasses.replace(config, near=0.0, far=VIEW_FAR)
 
 
 OCCUPANCY = Occupancy()

@@ -24,6 +24,7 @@ from jaxnerf.config import Config
 from jaxnerf.nerf import contraction, grouping, hash_encoding, networks, sampling, volume_rendering
 from jaxnerf.nerf.networks import Params, make_mlp, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
+from jaxnerf.nerf.samplers import proposal_options
 from jaxnerf.nerf.samplers.base import Sampler
 
 # The proposal networks' hash encodings (nerfacto's proposal fields): 5 levels of 2
@@ -184,10 +185,9 @@ def forward(
 
 
 class ProposalSampler(Sampler):
-    name = "proposal"
+    kind = proposal_options.KIND
     sums = ("loss", "squared_error", "interlevel", "distortion", "acc_sum", "acc_min",
             "acc_max")  # fmt: skip
-    budget_fields = frozenset({"proposal_samples", "final_samples", "proposal_levels"})
     # Render groups of 8 times the training groups' samples (2048 rays of unbounded_cpu's
     # 44 samples): its hash fields' small layers keep a group in cache either way, and
     # fewer groups spend less on the per-group work (the resampling, the loop) and use
@@ -286,14 +286,6 @@ class ProposalSampler(Sampler):
 
     def step_evaluations_per_ray(self, stats: dict, config: Config) -> float:
         return float(self.samples_per_ray(config))
-
-    def budget_point(self, values: dict, measured: float | None) -> tuple[float, str]:
-        levels, samples, final = (values["proposal_levels"], values["proposal_samples"],
-                                  values["final_samples"])  # fmt: skip
-        return levels * samples + final, f"{levels}x{samples} + {final}"
-
-    def budget_text(self, values: dict) -> str:
-        return self.budget_point(values, None)[1]
 
 
 PROPOSAL = ProposalSampler()
