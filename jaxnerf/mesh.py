@@ -25,6 +25,7 @@ from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.export import surfaces
 from jaxnerf.nerf import field_queries
 from jaxnerf.nerf.networks import Params
+from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.runs.run_folder import define_run_flags, quiet_library_logs, restore_run
 
 # The NeRF paper's own mesh notebook (bmild/nerf, extract_mesh.ipynb) cuts the fine
@@ -33,13 +34,16 @@ from jaxnerf.runs.run_folder import define_run_flags, quiet_library_logs, restor
 DEFAULT_THRESHOLD = 50.0
 
 
-def surface_network(params: Params) -> Params:
-    """The network whose field is the scene's: fine, else coarse, else the occupancy
-    sampler's one."""
-    for name in ("fine", "coarse", "field"):
-        if name in params:
-            return params[name]
-    raise ConfigError(f"The checkpoint's parameters hold no network ({sorted(params)}).")
+def surface_network(params: Params, config: Config) -> Params:
+    """The network whose field is the scene's, as the run's sampler names it (the
+    hierarchical sampler's fine network, else its coarse one; the others' field)."""
+    name = sampler_for(config).scene_network(config)
+    if name not in params:
+        raise ConfigError(
+            f"The checkpoint's parameters hold no network {name!r} ({sorted(params)}): "
+            "was it written with another --sampler?"
+        )
+    return params[name]
 
 
 def parse_box(text: str, config: Config) -> surfaces.Bounds:
@@ -69,7 +73,7 @@ def export_mesh(
     chunk: int = surfaces.DEFAULT_CHUNK,
 ) -> surfaces.Mesh:
     """Grid, marching cubes, colours and files of one run's network; prints progress."""
-    network = surface_network(params)
+    network = surface_network(params, config)
     compile_config = config.for_rendering()
     density_at = jax.jit(field_queries.density_at, static_argnames=("config",))
     density_fn = functools.partial(density_at, network, config=compile_config)

@@ -41,6 +41,16 @@ from jaxnerf.config import Config  # noqa: E402
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+def step_statistic_names(config: Config) -> set[str]:
+    """What a train step's statistics hold with config's sampler, as the sampler
+    declares them: the common ones, its own, and the train step's."""
+    from jaxnerf.nerf.samplers import base
+    from jaxnerf.nerf.samplers.registry import sampler_for
+
+    declared = {s.name for s in sampler_for(config).statistics}
+    return {*base.COMMON_STATISTICS, *declared, "loss", "psnr", "lr", "finite"}
+
+
 def _data_root() -> pathlib.Path | None:
     candidates = [os.environ.get("JAXNERF_DATA"), REPO_ROOT.parent / "shared" / "data"]
     for candidate in candidates:

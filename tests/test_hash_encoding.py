@@ -258,7 +258,7 @@ def test_a_saved_hash_run_evaluates_and_exports_with_its_encoding(straight_run, 
     assert config.encoding == "hash" and leaves_equal(state, straight)
     metrics = evaluation.evaluate_run(config, state, max_images=1)
     assert metrics["num_images"] == 1 and metrics["psnr"] > 8.0, metrics
-    network = mesh_app.surface_network(state.params)
+    network = mesh_app.surface_network(state.params, config)
     assert "hash_table" in network
     resolution = 12
     axes = np.meshgrid(*surfaces.grid_axes(config.grid_bounds, resolution), indexing="ij")

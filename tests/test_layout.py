@@ -244,6 +244,37 @@ def test_no_code_outside_the_registry_tests_which_sampler_a_config_names():
     assert not found, f"sampler names tested outside {SAMPLER_REGISTRY}: {found}"
 
 
+# The samplers' network keys, which only the samplers (and the hierarchical sampler's
+# plain reference, its second code path) may name.
+NETWORK_KEYS = {"fine", "coarse", "field"}
+
+
+def _network_keys_named(tree: ast.Module) -> list[int]:
+    """Lines that index with, list or compare a network key."""
+    lines = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Subscript):
+            values = [node.slice]
+        elif isinstance(node, ast.Tuple | ast.List | ast.Set):
+            values = node.elts
+        elif isinstance(node, ast.Compare):
+            values = [node.left, *node.comparators]
+        else:
+            continue
+        if any(isinstance(v, ast.Constant) and v.value in NETWORK_KEYS for v in values):
+            lines.append(node.lineno)
+    return lines
+
+
+def test_no_code_outside_the_samplers_names_a_network_key():
+    """The mesh export and the others ask the sampler (Sampler.scene_network)."""
+    allowed = ("jaxnerf.nerf.samplers.", "jaxnerf.nerf.reference")
+    found = {m: lines for m, tree in _sources().items()
+             if m.startswith("jaxnerf.") and not m.startswith(allowed)
+             and (lines := _network_keys_named(tree))}  # fmt: skip
+    assert not found, found
+
+
 def test_the_reports_and_the_viewer_know_every_sampler_by_its_kind():
     from jaxnerf.reports import sample_budgets
     from jaxnerf.viewer import sampler_controls

@@ -21,7 +21,7 @@ from jaxnerf.nerf import occupancy_grid as grid_lib
 from jaxnerf.runs import checkpoints, evaluation, run_folder
 from jaxnerf.scenes import builtin, datasets
 from jaxnerf.training import train_step
-from tests.conftest import leaves_equal
+from tests.conftest import leaves_equal, step_statistic_names
 
 from .test_faults import _Trainer, _write_flagfile
 from .test_parallel import _clean_env
@@ -77,10 +77,13 @@ def reference_run(occupancy_config, tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_training_learns_and_the_grid_skips_empty_space(reference_run):
+def test_training_learns_and_the_grid_skips_empty_space(reference_run, occupancy_config):
     state, train_dir = reference_run
     rows = [json.loads(line) for line in (train_dir / "metrics.jsonl").read_text().splitlines()]
     rows = [row for row in rows if "event" not in row]
+    # The progress rows: the step's statistics as the sampler declares them.
+    logged = {"step", "rays_per_sec", "attempt_seconds"}
+    assert set(rows[-1]) - logged == step_statistic_names(occupancy_config)
     assert rows[-1]["psnr"] > rows[0]["psnr"] + 2
     # After the warm-up the grid is thresholded: some cells are empty, rays miss them.
     assert rows[-1]["grid_occupied"] < 0.9

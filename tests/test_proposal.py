@@ -16,7 +16,7 @@ from jaxnerf.nerf.rays import Rays, unit_vectors
 from jaxnerf.nerf.samplers import proposal
 from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.training import train_step
-from tests.conftest import train_on_a_grey_world
+from tests.conftest import step_statistic_names, train_on_a_grey_world
 
 TINY = Config(
     sampler="proposal", encoding="hash", batch_size=64, proposal_samples=12, final_samples=6,
@@ -113,6 +113,7 @@ def test_the_proposal_sampler_trains_and_renders_the_same_in_any_chunk():
     state, stats, whole = train_on_a_grey_world(TINY, _rays(512), 30)
     assert state.sampler_state is None
     assert 0.0 <= float(stats["interlevel_loss"]) < 0.1
+    assert set(stats) == step_statistic_names(TINY)
     evaluations = sampler_for(TINY).evaluations_per_ray(whole, TINY)
     assert np.all(evaluations == 12 + 6)
 

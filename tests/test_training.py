@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 
 from jaxnerf import train as train_lib
+from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, TrainingError
 from jaxnerf.runs import checkpoints, evaluation, run_folder
 from jaxnerf.scenes import builtin, datasets
 from jaxnerf.training import train_step
-from tests.conftest import device_rays, leaves_equal
+from tests.conftest import device_rays, leaves_equal, step_statistic_names
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +41,7 @@ def test_train_steps_lower_the_loss(scene_config):
         state, stats = train_step.train_step(state, all_rays, all_pixels, cfg)
         losses.append(float(stats["loss"]))
     assert int(state.step) == 60
+    assert set(stats) == step_statistic_names(cfg)
     assert np.mean(losses[-10:]) < 0.6 * np.mean(losses[:10])
 
 
@@ -231,3 +233,25 @@ def test_the_machine_names_the_cpu_model():
     assert devices.machine_line(epyc_info) == line
     older = {"cpu_model": "AMD EPYC", "cpu_cores": 2, "jax": "0.10.2"}  # An older record.
     assert devices.machine_line(older) == "AMD EPYC, 2 cores, jax 0.10.2"
+
+
+@pytest.mark.parametrize(
+    "sampler, shown",
+    [
+        ("hierarchical", ""),
+        ("occupancy", "  7.2 samples/ray  91% fit  3% empty  grid 12.5%"),
+        ("proposal", "  interlevel 2.50e-02  distortion 1.00e-03"),
+    ],
+)
+def test_the_progress_line_shows_the_statistics_its_sampler_declares(sampler, shown, capsys):
+    from jaxnerf.runs import progress_log
+
+    config = Config(sampler=sampler, max_steps=10, print_every=10)
+    stats = {"loss": 0.01, "psnr": 20.0, "lr": 1e-3, "samples_per_ray": 7.21, "rays_fit": 0.91,
+             "rays_empty": 0.03, "grid_occupied": 0.125, "interlevel_loss": 0.025,
+             "distortion_loss": 0.001}  # fmt: skip
+    progress = progress_log.Progress(config, 10, progress_log.MetricsLog(None, enabled=False))
+    progress.step_done(10, stats)
+    line = capsys.readouterr().out.splitlines()[-1]
+    assert line.startswith("step 10/10  loss 0.01000  psnr 20.00  lr 1.00e-03  ")
+    assert line.split(" rays/s", 1)[1] == f"{shown}  eta ?"  # One step: no rate yet.

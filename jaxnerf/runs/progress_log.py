@@ -11,6 +11,7 @@ import time
 
 from jaxnerf.config import Config
 from jaxnerf.errors import TrainingError
+from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.runs import attempt_fence, tensorboard_log
 
 
@@ -85,6 +86,7 @@ class Progress:
         board: tensorboard_log.TensorBoardLog | None = None,
     ):
         self.config, self.last_step, self.log, self.board = config, last_step, log, board
+        self.sampler = sampler_for(config)
         self.restart()
 
     def restart(self) -> None:
@@ -121,16 +123,15 @@ class Progress:
         eta = "?"
         if math.isfinite(steps_per_sec):
             eta = datetime.timedelta(seconds=int((self.last_step - step) / steps_per_sec))
-        marched = ""
-        if "samples_per_ray" in row:  # The occupancy sampler's work.
-            marched = (
-                f"  {row['samples_per_ray']:.1f} samples/ray  {row['rays_fit']:.0%} fit  "
-                f"{row['rays_empty']:.0%} empty  grid {row['grid_occupied']:.1%}"
-            )
+        # The statistics the sampler declares (the occupancy sampler's work, the
+        # proposal sampler's losses).
+        declared = "".join(
+            f"  {s.shown.format(row[s.name])}" for s in self.sampler.statistics if s.name in row
+        )
         print(
             f"step {step}/{self.config.max_steps}  loss {row['loss']:.5f}  "
             f"psnr {row['psnr']:.2f}  lr {row['lr']:.2e}  "
-            f"{row['rays_per_sec']:.0f} rays/s{marched}  eta {eta}",
+            f"{row['rays_per_sec']:.0f} rays/s{declared}  eta {eta}",
             flush=True,
         )
         self.window_start, self.window_steps = time.perf_counter(), 0

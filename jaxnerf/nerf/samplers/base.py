@@ -11,6 +11,7 @@ step's. Rendering takes one chunk of rays at a time.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -54,6 +55,21 @@ def zero_sums(names: tuple[str, ...]) -> dict[str, jnp.ndarray]:
     return {name: jnp.asarray(_EXTREMES[name][1]) if name in _EXTREMES else zero for name in names}
 
 
+# The statistics every sampler's finish gives (train_step adds "loss", "psnr", "lr"
+# and "finite"): the MSE of the final and the first pass, the opacity's mean and range.
+COMMON_STATISTICS = ("mse", "mse_coarse", "acc", "acc_min", "acc_max")
+
+
+@dataclasses.dataclass(frozen=True)
+class Statistic:
+    """A statistic of a train step beyond COMMON_STATISTICS, from finish or state_stats:
+    its name (in the step's statistics and metrics.jsonl) and how a progress line
+    shows it, a format of its value ("{:.1f} samples/ray")."""
+
+    name: str
+    shown: str
+
+
 class Sampler:
     """The base of the samplers (hierarchical.py, occupancy.py): defaults that the
     implementations override where they differ."""
@@ -64,6 +80,9 @@ class Sampler:
                                     contracts_space=False)  # fmt: skip
     # The names of group_loss's statistics, in the order they accumulate.
     sums: tuple[str, ...] = ()
+    # The step's statistics it gives beyond COMMON_STATISTICS (finish's, then
+    # state_stats'), each shown on the progress line.
+    statistics: tuple[Statistic, ...] = ()
     # Whether --group_rays changes what is trained (each group has its own budget), and
     # so may not change when a run resumes.
     grouping_changes_training: bool = False
@@ -85,6 +104,11 @@ class Sampler:
     def network_names(self, config: Config) -> tuple[str, ...]:
         """The networks of the parameter tree, in the order their keys are drawn."""
         raise NotImplementedError
+
+    def scene_network(self, config: Config) -> str:
+        """The network whose density is the scene's (the final pass's): what a mesh is
+        cut from. The first of network_names by default."""
+        return self.network_names(config)[0]
 
     def init_params(self, key: jax.Array, config: Config) -> Params:
         """The parameters at step 0: {name: one network's parameters}."""
@@ -151,8 +175,9 @@ class Sampler:
     def finish(
         self, sums: dict[str, jnp.ndarray], grads: Params, batch: int
     ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray], Params]:
-        """The batch's loss, statistics ({"mse", "mse_coarse", "acc", "acc_min",
-        "acc_max", ...}) and gradients from the summed group statistics and gradients."""
+        """The batch's loss, statistics (COMMON_STATISTICS and those of `statistics`
+        that state_stats does not give) and gradients, from the summed group statistics
+        and gradients."""
         raise NotImplementedError
 
     # Rendering.

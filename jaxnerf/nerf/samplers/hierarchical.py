@@ -114,6 +114,9 @@ class Hierarchical(Sampler):
     def network_names(self, config: Config) -> tuple[str, ...]:
         return ("coarse", "fine") if config.num_fine_samples > 0 else ("coarse",)
 
+    def scene_network(self, config: Config) -> str:
+        return self.network_names(config)[-1]  # The fine network, where there is one.
+
     def samples_per_ray(self, config: Config) -> int:
         return config.num_coarse_samples + config.num_fine_samples
 

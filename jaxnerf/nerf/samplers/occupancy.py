@@ -15,7 +15,7 @@ from jaxnerf.nerf import occupancy_grid as grid_lib
 from jaxnerf.nerf.networks import Params, make_mlp, point_inputs, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
 from jaxnerf.nerf.samplers import occupancy_options
-from jaxnerf.nerf.samplers.base import RAY_IO_BYTES, Sampler, render_sample_bytes
+from jaxnerf.nerf.samplers.base import RAY_IO_BYTES, Sampler, Statistic, render_sample_bytes
 
 
 def _packed_points(
@@ -130,6 +130,12 @@ class Occupancy(Sampler):
     kind = occupancy_options.KIND
     sums = ("squared_error", "num_fit", "acc_sum", "acc_min", "acc_max", "num_samples",
             "num_empty")  # fmt: skip
+    # Network evaluations per ray of the batch; the fractions of the batch that fit the
+    # budget and whose march kept no step; the grid's occupied fraction.
+    statistics = (
+        Statistic("samples_per_ray", "{:.1f} samples/ray"), Statistic("rays_fit", "{:.0%} fit"),
+        Statistic("rays_empty", "{:.0%} empty"), Statistic("grid_occupied", "grid {:.1%}"),
+    )  # fmt: skip
     # Each group of rays has its share of the sample budget: grouping decides which
     # rays fit, so it changes what is trained.
     grouping_changes_training = True
@@ -201,9 +207,7 @@ class Occupancy(Sampler):
         }
 
     def finish(self, sums: dict, grads: Params, batch: int) -> tuple:
-        """The MSE over the rays that fit; also "samples_per_ray" (network evaluations
-        per ray of the batch), "rays_fit" and "rays_empty" (the fractions of the batch
-        that fit, and whose march kept no step)."""
+        """The MSE over the rays that fit, and the statistics (but the grid's)."""
         num_fit = sums["num_fit"]
         scale = 1.0 / (3.0 * jnp.maximum(num_fit, 1.0))
         grads = jax.tree.map(lambda g: g * scale, grads)

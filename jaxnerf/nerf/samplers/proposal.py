@@ -25,7 +25,7 @@ from jaxnerf.nerf import contraction, grouping, hash_encoding, networks, samplin
 from jaxnerf.nerf.networks import Params, make_mlp, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
 from jaxnerf.nerf.samplers import proposal_options
-from jaxnerf.nerf.samplers.base import Sampler
+from jaxnerf.nerf.samplers.base import Sampler, Statistic
 
 # The proposal networks' hash encodings (nerfacto's proposal fields): 5 levels of 2
 # features, tables of 2^14 rows, 16 to PROPOSAL_FINEST[level] cells a side, and one
@@ -188,6 +188,9 @@ class ProposalSampler(Sampler):
     kind = proposal_options.KIND
     sums = ("loss", "squared_error", "interlevel", "distortion", "acc_sum", "acc_min",
             "acc_max")  # fmt: skip
+    # mip-NeRF 360's losses, as they enter the loss (before their weights).
+    statistics = (Statistic("interlevel_loss", "interlevel {:.2e}"),
+                  Statistic("distortion_loss", "distortion {:.2e}"))  # fmt: skip
     # Render groups of 8 times the training groups' samples (2048 rays of unbounded_cpu's
     # 44 samples): its hash fields' small layers keep a group in cache either way, and
     # fewer groups spend less on the per-group work (the resampling, the loop) and use
