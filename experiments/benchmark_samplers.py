@@ -97,7 +97,7 @@ def time_run_train_step(
             result[name] = float(np.mean([s[name] for s in history]))
         elif everywhere is not None:
             result[name] = everywhere
-    if sampler.grouping_changes_training:  # A budget of samples per ray.
+    if sampler.kind.grouping_changes_training:  # A budget of samples per ray.
         result["budget_per_ray"] = sampler.samples_per_ray(config)
     return result, state
 
@@ -111,7 +111,7 @@ def compare_run(
     """
     config, state = run_folder.restore_run(train_dir)
     sampler = config.sampler
-    if compaction and compaction in sampler_for(config).compactions:
+    if compaction and compaction in config.sampler_kind.compactions:
         config = dataclasses.replace(config, compaction=compaction)
         sampler = f"occupancy ({compaction})"
     entry = {"train_dir": train_dir, "sampler": sampler, "step": int(state.step)}
@@ -195,19 +195,18 @@ def compare_samplers(
     """compare_run for each run (each of `compactions` for occupancy runs); prints a line
     per run, then the table; with `paper_network` also the first occupancy run's view
     rendered by the paper's network (time_paper_network_render)."""
-    entries = []
+    entries, grid_runs = [], []
     for train_dir in train_dirs:
         config = config_lib.Config.load(pathlib.Path(train_dir) / "config.json")
-        chosen = compactions if sampler_for(config).compactions else []
+        if config.sampler_kind.covers_grid_box:  # The occupancy sampler's: it has a grid.
+            grid_runs.append(train_dir)
+        chosen = compactions if config.sampler_kind.compactions else []
         for compaction in chosen or [None]:
             entries.append(compare_run(train_dir, steps, render_repeats, compaction))
             print(sampler_line(entries[-1]), flush=True)
     table = sampler_table(entries)
     print("\n" + table + "\n", flush=True)
     report = {"runs": entries, "table": table}
-    occupancy_runs = [e["train_dir"] for e in entries if e["sampler"].startswith("occupancy")]
-    if paper_network and occupancy_runs:
-        report["paper_network_render"] = time_paper_network_render(
-            occupancy_runs[0], render_repeats
-        )
+    if paper_network and grid_runs:
+        report["paper_network_render"] = time_paper_network_render(grid_runs[0], render_repeats)
     return report

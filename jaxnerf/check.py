@@ -24,7 +24,6 @@ from jaxnerf import config_flags
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
 from jaxnerf.nerf import occupancy_grid as grid_lib
-from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.scenes import capture_report, datasets, reading
 
 
@@ -164,7 +163,7 @@ def summarize(config: Config, splits: dict[str, reading.SceneSplit]) -> str:
                 f"the origin lies outside [--near, --far] = [{config.near:g}, {config.far:g}] "
                 f"for {outside} of {len(all_poses)} cameras; check --near and --far."
             )
-    if sampler_for(config).covers_grid_box:
+    if config.sampler_kind.covers_grid_box:
         frame = "NDC" if config.use_ndc else "contracted" if config.scene_contraction else "world"
         lines.append(
             f"occupancy grid: {config.grid_resolution}^3 cells over "

@@ -34,7 +34,6 @@ from absl import app, flags
 from jaxnerf import config_flags, devices
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError, run_main
-from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.runs import (
     attempt_fence,
     checkpoints,
@@ -143,7 +142,7 @@ def _train(config: Config, until_step: int | None, stop: StopRequest) -> train_s
         f"{split.height} ({layout.num_rays} rays) from {config.data_dir} on "
         f"{devices.describe(mesh)}, {config.batch_size // mesh.size} rays per device and step"
     )
-    if sampler_for(config).covers_grid_box:
+    if config.sampler_kind.covers_grid_box:
         for warning in datasets.grid_box_warnings(split, config):
             print(f"Warning: {warning}")
     precision_warning = slow_mixed_precision_warning(config, mesh)

@@ -10,7 +10,6 @@ from jaxnerf import config as config_lib
 from jaxnerf import devices
 from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
-from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.runs import attempt_fence
 
 
@@ -53,7 +52,7 @@ def check_resume_config(config: Config, saved_path: pathlib.Path) -> list[str]:
         )
 
     safe = config_lib.SAFE_TO_CHANGE_ON_RESUME
-    if sampler_for(saved).grouping_changes_training:
+    if saved.sampler_kind.grouping_changes_training:
         safe = safe - {"group_rays"}
     unsafe = [n for n in changed if n not in safe]
     if unsafe:

@@ -83,13 +83,6 @@ class Sampler:
     # The step's statistics it gives beyond COMMON_STATISTICS (finish's, then
     # state_stats'), each shown on the progress line.
     statistics: tuple[Statistic, ...] = ()
-    # Whether --group_rays changes what is trained (each group has its own budget), and
-    # so may not change when a run resumes.
-    grouping_changes_training: bool = False
-    # Whether the sampler covers the grid's box (--grid_box) rather than [near, far].
-    covers_grid_box: bool = False
-    # The ways it packs a batch's samples (--compaction), where it has a choice.
-    compactions: tuple[str, ...] = ()
     # Samples per render group on a CPU (when --group_rays is 0): the training groups'
     # by default.
     cpu_render_samples_per_group: int = grouping.CPU_SAMPLES_PER_GROUP

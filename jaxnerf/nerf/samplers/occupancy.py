@@ -136,11 +136,6 @@ class Occupancy(Sampler):
         Statistic("samples_per_ray", "{:.1f} samples/ray"), Statistic("rays_fit", "{:.0%} fit"),
         Statistic("rays_empty", "{:.0%} empty"), Statistic("grid_occupied", "grid {:.1%}"),
     )  # fmt: skip
-    # Each group of rays has its share of the sample budget: grouping decides which
-    # rays fit, so it changes what is trained.
-    grouping_changes_training = True
-    covers_grid_box = True
-    compactions = ("packed", "per_ray")
 
     def network_names(self, config: Config) -> tuple[str, ...]:
         return ("field",)

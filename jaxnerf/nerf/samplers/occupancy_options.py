@@ -13,9 +13,13 @@ from jaxnerf.errors import ConfigError
 from jaxnerf.nerf.samplers.sampler_kind import SamplerKind
 from jaxnerf.option_rules import option
 
-KIND = SamplerKind("occupancy", composites_random_background=True, contracts_space=True)
 # The values of --compaction.
 COMPACTIONS = ("packed", "per_ray")
+# Each group of rays has its share of the sample budget: grouping decides which rays fit,
+# so it changes what is trained.
+KIND = SamplerKind("occupancy", composites_random_background=True, contracts_space=True,
+                   covers_grid_box=True, grouping_changes_training=True,
+                   compactions=COMPACTIONS)  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)

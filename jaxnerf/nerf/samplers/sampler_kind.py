@@ -14,8 +14,17 @@ class SamplerKind:
     composites_random_background: it trains on random background colours
       (--random_background).
     contracts_space: it samples contracted space (--scene_contraction).
+    covers_grid_box: it covers the grid's box (--grid_box) rather than [near, far], so
+      the box is checked against the cameras' rays.
+    grouping_changes_training: --group_rays changes what it trains (each group has its
+      own sample budget), so a resumed run may not change it.
+    compactions: the ways it packs a batch's samples (--compaction), where it has a
+      choice.
     """
 
     name: str
     composites_random_background: bool
     contracts_space: bool
+    covers_grid_box: bool = False
+    grouping_changes_training: bool = False
+    compactions: tuple[str, ...] = ()
