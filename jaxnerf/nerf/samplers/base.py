@@ -49,6 +49,30 @@ def combine_sums(total: dict[str, jnp.ndarray], group: dict[str, jnp.ndarray]) -
     return {name: _EXTREMES.get(name, (jnp.add,))[0](total[name], group[name]) for name in total}
 
 
+def opacity_sums(acc: jnp.ndarray, counted: jnp.ndarray | None = None) -> dict:
+    """A group's opacity statistics: "acc_sum", "acc_min", "acc_max" of acc [group]
+    (over the rays where counted [group] holds, where given)."""
+    if counted is None:
+        return {"acc_sum": jnp.sum(acc), "acc_min": jnp.min(acc), "acc_max": jnp.max(acc)}
+    return {
+        "acc_sum": jnp.sum(jnp.where(counted, acc, 0.0)),
+        "acc_min": jnp.min(jnp.where(counted, acc, jnp.inf)),
+        "acc_max": jnp.max(jnp.where(counted, acc, -jnp.inf)),
+    }
+
+
+def opacity_statistics(sums: dict, count: jnp.ndarray | int) -> dict:
+    """The step's "acc" (the mean over `count` rays), "acc_min" and "acc_max", from the
+    groups' summed opacity_sums."""
+    return {"acc": sums["acc_sum"] / count, "acc_min": sums["acc_min"], "acc_max": sums["acc_max"]}
+
+
+def on_background(pixels: jnp.ndarray, background: jnp.ndarray) -> jnp.ndarray:
+    """Training pixels [group, 4] (colour premultiplied by alpha, and alpha) composited
+    on each ray's background colour [group, 3]: [group, 3]."""
+    return pixels[:, :3] + (1.0 - pixels[:, 3:]) * background
+
+
 def zero_sums(names: tuple[str, ...]) -> dict[str, jnp.ndarray]:
     """The statistics of no group: 0 for sums, +-inf for the extremes."""
     zero = jnp.zeros((), jnp.float32)

@@ -15,7 +15,7 @@ from jaxnerf.nerf import networks, sampling, volume_rendering
 from jaxnerf.nerf.networks import Params, make_mlp, point_inputs, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
 from jaxnerf.nerf.samplers import hierarchical_options
-from jaxnerf.nerf.samplers.base import Sampler
+from jaxnerf.nerf.samplers.base import Sampler, opacity_statistics, opacity_sums
 
 
 class RayNoise(NamedTuple):
@@ -145,24 +145,19 @@ class Hierarchical(Sampler):
         """The group's share of the batch loss (the sum of the coarse and fine MSE)."""
         results = render_rays(params, rays, config, per_ray)
         squared_errors = [jnp.sum((result.rgb - pixels) ** 2) for result in results]
-        acc = results[-1].acc
         loss = sum(squared_errors) / (3 * batch)
         return loss, {
             "loss": loss,
             "sq_coarse": squared_errors[0],
             "sq_fine": squared_errors[-1],
-            "acc_sum": jnp.sum(acc),
-            "acc_min": jnp.min(acc),
-            "acc_max": jnp.max(acc),
+            **opacity_sums(results[-1].acc),
         }
 
     def finish(self, sums: dict, grads: Params, batch: int) -> tuple:
         stats = {
             "mse_coarse": sums["sq_coarse"] / (3 * batch),
             "mse": sums["sq_fine"] / (3 * batch),
-            "acc": sums["acc_sum"] / batch,
-            "acc_min": sums["acc_min"],
-            "acc_max": sums["acc_max"],
+            **opacity_statistics(sums, batch),
         }
         return sums["loss"], stats, grads
 

@@ -15,7 +15,15 @@ from jaxnerf.nerf import occupancy_grid as grid_lib
 from jaxnerf.nerf.networks import Params, make_mlp, point_inputs, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
 from jaxnerf.nerf.samplers import occupancy_options
-from jaxnerf.nerf.samplers.base import RAY_IO_BYTES, Sampler, Statistic, render_sample_bytes
+from jaxnerf.nerf.samplers.base import (
+    RAY_IO_BYTES,
+    Sampler,
+    Statistic,
+    on_background,
+    opacity_statistics,
+    opacity_sums,
+    render_sample_bytes,
+)
 
 
 def _packed_points(
@@ -177,7 +185,7 @@ class Occupancy(Sampler):
         jitter, background = per_ray
         key = per_group
         if background is not None:
-            pixels = pixels[:, :3] + (1.0 - pixels[:, 3:]) * background
+            pixels = on_background(pixels, background)
         noise = None
         if config.density_noise > 0:
             slots = rays.origins.shape[0] * config.samples_per_ray
@@ -194,9 +202,7 @@ class Occupancy(Sampler):
         return squared_error, {
             "squared_error": squared_error,
             "num_fit": jnp.sum(fits, dtype=jnp.float32),
-            "acc_sum": jnp.sum(jnp.where(fits, result.acc, 0.0)),
-            "acc_min": jnp.min(jnp.where(fits, result.acc, jnp.inf)),
-            "acc_max": jnp.max(jnp.where(fits, result.acc, -jnp.inf)),
+            **opacity_sums(result.acc, fits),
             "num_samples": jnp.sum(result.num_samples, dtype=jnp.float32),
             "num_empty": jnp.sum(result.num_kept == 0, dtype=jnp.float32),
         }
@@ -210,9 +216,7 @@ class Occupancy(Sampler):
         stats = {
             "mse_coarse": mse,
             "mse": mse,
-            "acc": sums["acc_sum"] / jnp.maximum(num_fit, 1.0),
-            "acc_min": sums["acc_min"],
-            "acc_max": sums["acc_max"],
+            **opacity_statistics(sums, jnp.maximum(num_fit, 1.0)),
             "samples_per_ray": sums["num_samples"] / batch,
             "rays_fit": num_fit / batch,
             "rays_empty": sums["num_empty"] / batch,

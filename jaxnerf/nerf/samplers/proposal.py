@@ -25,7 +25,13 @@ from jaxnerf.nerf import contraction, grouping, hash_encoding, networks, samplin
 from jaxnerf.nerf.networks import Params, make_mlp, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
 from jaxnerf.nerf.samplers import proposal_options
-from jaxnerf.nerf.samplers.base import Sampler, Statistic
+from jaxnerf.nerf.samplers.base import (
+    Sampler,
+    Statistic,
+    on_background,
+    opacity_statistics,
+    opacity_sums,
+)
 
 # The proposal networks' hash encodings (nerfacto's proposal fields): 5 levels of 2
 # features, tables of 2^14 rows, 16 to PROPOSAL_FINEST[level] cells a side, and one
@@ -247,7 +253,7 @@ class ProposalSampler(Sampler):
             if config.white_background:  # forward put white behind; take it away.
                 rgb = rgb - (1.0 - final["acc"][:, None])
             rgb = rgb + (1.0 - final["acc"][:, None]) * background
-            pixels = pixels[:, :3] + (1.0 - pixels[:, 3:]) * background
+            pixels = on_background(pixels, background)
         squared_error = jnp.sum((rgb - pixels[:, :3]) ** 2)
         interlevel = sum(
             jnp.sum(interlevel_loss(final["s_edges"], final["weights"], edges, weights))
@@ -261,18 +267,15 @@ class ProposalSampler(Sampler):
             + config.interlevel_loss_weight * interlevel
             + config.distortion_loss_weight * distortion
         ) / batch
-        acc = final["acc"]
         return loss, {
             "loss": loss, "squared_error": squared_error, "interlevel": interlevel,
-            "distortion": distortion, "acc_sum": jnp.sum(acc), "acc_min": jnp.min(acc),
-            "acc_max": jnp.max(acc),
+            "distortion": distortion, **opacity_sums(final["acc"]),
         }  # fmt: skip
 
     def finish(self, sums: dict, grads: Params, batch: int) -> tuple:
         mse = sums["squared_error"] / (3 * batch)
         stats = {
-            "mse_coarse": mse, "mse": mse, "acc": sums["acc_sum"] / batch,
-            "acc_min": sums["acc_min"], "acc_max": sums["acc_max"],
+            "mse_coarse": mse, "mse": mse, **opacity_statistics(sums, batch),
             "interlevel_loss": sums["interlevel"] / batch,
             "distortion_loss": sums["distortion"] / batch,
         }  # fmt: skip
