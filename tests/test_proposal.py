@@ -14,6 +14,7 @@ from jaxnerf.errors import ConfigError
 from jaxnerf.nerf import contraction, model
 from jaxnerf.nerf.rays import Rays, unit_vectors
 from jaxnerf.nerf.samplers import proposal
+from jaxnerf.nerf.samplers.base import Group
 from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.training import train_step
 from tests.conftest import step_statistic_names, train_on_a_grey_world
@@ -163,14 +164,16 @@ def test_a_random_background_shows_through_an_empty_field_and_not_through_opaque
     loss = jax.jit(sampler.group_loss, static_argnames=("config", "batch"))
     for white in (False, True):
         config = dataclasses.replace(TINY, random_background=True, white_background=white)
-        per_ray, per_group = sampler.draws(key, 32, 1, config, jnp.asarray(0))
-        background = np.asarray(per_ray[1])
-        _, sums = loss(params, None, rays, pixels, per_ray, per_group, config=config, batch=32)
+        draws = sampler.draws(key, 32, 1, config, jnp.asarray(0))
+        per_ray = draws.per_ray
+        background = np.asarray(per_ray.background)
+        group = Group(rays, pixels, per_ray, draws.per_group)
+        _, sums = loss(params, None, group, config=config, batch=32)
         expected = np.sum((background[16:] - colour[16:]) ** 2)
         np.testing.assert_allclose(float(sums["squared_error"]), expected, rtol=1e-5)
     # The samples' draws are those of a run without the background.
     plain, _ = sampler.draws(key, 32, 1, TINY, jnp.asarray(0))
-    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(per_ray[0]), strict=True):
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(per_ray.uniforms), strict=True):
         np.testing.assert_array_equal(a, b)
 
 

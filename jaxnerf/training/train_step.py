@@ -17,7 +17,7 @@ from jaxnerf.config import Config
 from jaxnerf.metrics.image_quality import mse_to_psnr
 from jaxnerf.nerf import grouping, model
 from jaxnerf.nerf import rays as rays_lib
-from jaxnerf.nerf.samplers.base import combine_sums, zero_sums
+from jaxnerf.nerf.samplers.base import Group, combine_sums, zero_sums
 from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.training import ray_store
 
@@ -174,26 +174,22 @@ def loss_and_grads(
     sampler = sampler_for(config)
     batch = pixels.shape[0]
     num_groups = batch // sampler.group_size(batch, config, 1 if mesh is None else mesh.size)
-    per_ray, per_group = sampler.draws(key, batch, num_groups, config, jnp.asarray(step))
+    draws = sampler.draws(key, batch, num_groups, config, jnp.asarray(step))
     grad_fn = jax.value_and_grad(sampler.group_loss, has_aux=True)
     if num_groups == 1:
-        first = jax.tree.map(lambda x: x[0], per_group)
-        (_, sums), grads = grad_fn(
-            params, sampler_state, rays, pixels, per_ray, first, config, batch
-        )
+        first = jax.tree.map(lambda x: x[0], draws.per_group)
+        group = Group(rays, pixels, draws.per_ray, first)
+        (_, sums), grads = grad_fn(params, sampler_state, group, config, batch)
     else:
 
-        def add_group(carry, group):
-            group_rays, group_pixels, group_per_ray, group_extra = group
-            (_, sums), grads = grad_fn(
-                params, sampler_state, group_rays, group_pixels, group_per_ray, group_extra,
-                config, batch,
-            )  # fmt: skip
+        def add_group(carry, group: Group):
+            (_, sums), grads = grad_fn(params, sampler_state, group, config, batch)
             total_sums, total_grads = carry
             return (combine_sums(total_sums, sums), jax.tree.map(jnp.add, total_grads, grads)), None
 
         start = (zero_sums(sampler.sums), jax.tree.map(jnp.zeros_like, params))
-        groups = grouping.to_groups((rays, pixels, per_ray), num_groups, mesh) + (per_group,)
+        split = grouping.to_groups((rays, pixels, draws.per_ray), num_groups, mesh)
+        groups = Group(*split, draws.per_group)
         (sums, grads), _ = jax.lax.scan(add_group, start, groups)
     return sampler.finish(sums, grads, batch)
 

@@ -12,7 +12,7 @@ step's. Rendering takes one chunk of rays at a time.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -77,6 +77,32 @@ def zero_sums(names: tuple[str, ...]) -> dict[str, jnp.ndarray]:
     """The statistics of no group: 0 for sums, +-inf for the extremes."""
     zero = jnp.zeros((), jnp.float32)
     return {name: jnp.asarray(_EXTREMES[name][1]) if name in _EXTREMES else zero for name in names}
+
+
+class Draws(NamedTuple):
+    """A train step's randomness, drawn for the whole batch up front (Sampler.draws).
+
+    per_ray: a tree of [batch, ...] arrays (the sampler's own record), split into the
+      groups with the rays; None where it draws nothing per ray.
+    per_group: a tree of [num_groups, ...] arrays, one row per group; or None.
+    """
+
+    per_ray: Any
+    per_group: Any
+
+
+class Group(NamedTuple):
+    """One group of a training batch, as group_loss sees it.
+
+    rays: Rays [group]. pixels: [group, 3] colours, or with --random_background [group,
+    4] premultiplied colours and alpha. per_ray, per_group: the group's rows of the
+    batch's Draws.
+    """
+
+    rays: Rays
+    pixels: jnp.ndarray
+    per_ray: Any
+    per_group: Any
 
 
 # The statistics every sampler's finish gives (train_step adds "loss", "psnr", "lr"
@@ -166,27 +192,18 @@ class Sampler:
 
     def draws(
         self, key: jax.Array, batch: int, num_groups: int, config: Config, step: jax.Array
-    ) -> tuple:
-        """The step's randomness, drawn for the whole batch up front: (per_ray, a tree
-        of [batch, ...] arrays split into groups with the rays; per_group, a tree of
-        [num_groups, ...] arrays, one row per group; either may be None). step: the
-        train step's number (scalar int32), for what changes with it (the proposal
-        sampler's annealing)."""
+    ) -> Draws:
+        """The step's randomness, drawn for the whole batch up front. step: the train
+        step's number (scalar int32), for what changes with it (the proposal sampler's
+        annealing)."""
         raise NotImplementedError
 
     def group_loss(
-        self,
-        params: Params,
-        state: Any,
-        rays: Rays,
-        pixels: jnp.ndarray,
-        per_ray: Any,
-        per_group: Any,
-        config: Config,
-        batch: int,
+        self, params: Params, state: Any, group: Group, config: Config, batch: int
     ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
-        """One group's loss (differentiated; the group's share, summed over groups) and
-        its statistics {name in self.sums: scalar}. rays: [group]; pixels: [group, C]."""
+        """One group's loss (differentiated; the group's share of the batch's, summed
+        over groups) and its statistics {name in self.sums: scalar}. batch: the rays of
+        the whole batch."""
         raise NotImplementedError
 
     def finish(

@@ -15,7 +15,7 @@ from jaxnerf.nerf import networks, sampling, volume_rendering
 from jaxnerf.nerf.networks import Params, make_mlp, point_inputs, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
 from jaxnerf.nerf.samplers import hierarchical_options
-from jaxnerf.nerf.samplers.base import Sampler, opacity_statistics, opacity_sums
+from jaxnerf.nerf.samplers.base import Draws, Group, Sampler, opacity_statistics, opacity_sums
 
 
 class RayNoise(NamedTuple):
@@ -135,16 +135,16 @@ class Hierarchical(Sampler):
 
     def draws(
         self, key: jax.Array, batch: int, num_groups: int, config: Config, step: jax.Array
-    ) -> tuple:
-        return draw_noise(key, batch, config), None
+    ) -> Draws:
+        """Per ray: the density noise of each pass (RayNoise)."""
+        return Draws(draw_noise(key, batch, config), None)
 
     def group_loss(
-        self, params: Params, state: Any, rays: Rays, pixels: jnp.ndarray, per_ray: RayNoise,
-        per_group: Any, config: Config, batch: int,
-    ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:  # fmt: skip
+        self, params: Params, state: Any, group: Group, config: Config, batch: int
+    ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
         """The group's share of the batch loss (the sum of the coarse and fine MSE)."""
-        results = render_rays(params, rays, config, per_ray)
-        squared_errors = [jnp.sum((result.rgb - pixels) ** 2) for result in results]
+        results = render_rays(params, group.rays, config, group.per_ray)
+        squared_errors = [jnp.sum((result.rgb - group.pixels) ** 2) for result in results]
         loss = sum(squared_errors) / (3 * batch)
         return loss, {
             "loss": loss,

@@ -5,6 +5,8 @@ updated from the network's density on a schedule."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh
@@ -17,6 +19,8 @@ from jaxnerf.nerf.rays import Rays
 from jaxnerf.nerf.samplers import occupancy_options
 from jaxnerf.nerf.samplers.base import (
     RAY_IO_BYTES,
+    Draws,
+    Group,
     Sampler,
     Statistic,
     on_background,
@@ -134,6 +138,14 @@ def updated_grid(
     return jax.lax.switch(branch, [lambda g: g, whole, sweep], grid)
 
 
+class MarchRayDraws(NamedTuple):
+    """A batch's draws per ray: the march's jitter [batch] and, with
+    --random_background, a background colour [batch, 3] (else None)."""
+
+    jitter: jnp.ndarray
+    background: jnp.ndarray | None
+
+
 class Occupancy(Sampler):
     kind = occupancy_options.KIND
     sums = ("squared_error", "num_fit", "acc_sum", "acc_min", "acc_max", "num_samples",
@@ -162,28 +174,25 @@ class Occupancy(Sampler):
 
     def draws(
         self, key: jax.Array, batch: int, num_groups: int, config: Config, step: jax.Array
-    ) -> tuple:
-        """Per ray: the march's jitter [batch] and, with --random_background, a
-        background colour [batch, 3]; per group: the key of its density noise."""
+    ) -> Draws:
+        """Per ray: MarchRayDraws; per group: the key of its density noise."""
         jitter_key, noise_key, background_key = jax.random.split(key, 3)
         jitter = jax.random.uniform(jitter_key, (batch,))
         background = None
         if config.random_background:
             background = jax.random.uniform(background_key, (batch, 3))
-        return (jitter, background), jax.random.split(noise_key, num_groups)
+        return Draws(MarchRayDraws(jitter, background), jax.random.split(noise_key, num_groups))
 
     def group_loss(
-        self, params: Params, state: grid_lib.OccupancyGrid, rays: Rays, pixels: jnp.ndarray,
-        per_ray: tuple, per_group: jax.Array, config: Config, batch: int,
+        self, params: Params, state: grid_lib.OccupancyGrid, group: Group, config: Config,
+        batch: int,
     ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:  # fmt: skip
         """The group's summed squared error over its rays whose samples fit the budget
-        (ray_marching.train_pass), and its statistics.
-
-        pixels: [group, 3] colours, or with a background [group, 4] premultiplied
-          colours and alpha, composited here on it.
-        """
-        jitter, background = per_ray
-        key = per_group
+        (ray_marching.train_pass), and its statistics; pixels with a background are
+        composited here on it."""
+        rays, pixels = group.rays, group.pixels
+        jitter, background = group.per_ray
+        key = group.per_group
         if background is not None:
             pixels = on_background(pixels, background)
         noise = None

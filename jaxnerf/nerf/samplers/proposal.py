@@ -14,7 +14,7 @@ network's weights on every interval), the final network from the photometric los
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +26,8 @@ from jaxnerf.nerf.networks import Params, make_mlp, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
 from jaxnerf.nerf.samplers import proposal_options
 from jaxnerf.nerf.samplers.base import (
+    Draws,
+    Group,
     Sampler,
     Statistic,
     on_background,
@@ -190,6 +192,14 @@ def forward(
     return proposals, final
 
 
+class ProposalRayDraws(NamedTuple):
+    """A batch's draws per ray: _uniforms' draws of the samples and, with
+    --random_background, a background colour [batch, 3] (else None)."""
+
+    uniforms: Any
+    background: jnp.ndarray | None
+
+
 class ProposalSampler(Sampler):
     kind = proposal_options.KIND
     sums = ("loss", "squared_error", "interlevel", "distortion", "acc_sum", "acc_min",
@@ -222,32 +232,32 @@ class ProposalSampler(Sampler):
 
     def draws(
         self, key: jax.Array, batch: int, num_groups: int, config: Config, step: jax.Array
-    ) -> tuple:
-        """Per ray: _uniforms' draws and, with --random_background, a background colour
-        [batch, 3] (its own key, so the samples' draws are those of a run without); per
-        group, with --proposal_anneal_steps, the step's annealing exponent."""
+    ) -> Draws:
+        """Per ray: ProposalRayDraws (the background from its own key, so the samples'
+        draws are those of a run without); per group, with --proposal_anneal_steps, the
+        step's annealing exponent."""
         background = None
         if config.random_background:
             background = jax.random.uniform(jax.random.fold_in(key, 1), (batch, 3))
         anneal = None
         if config.proposal_anneal_steps > 0:
             anneal = jnp.full((num_groups,), anneal_exponent(step, config))
-        return (_uniforms(key, batch, config), background), anneal
+        return Draws(ProposalRayDraws(_uniforms(key, batch, config), background), anneal)
 
     def group_loss(
-        self, params: Params, state: Any, rays: Rays, pixels: jnp.ndarray, per_ray: tuple,
-        per_group: Any, config: Config, batch: int,
-    ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:  # fmt: skip
+        self, params: Params, state: Any, group: Group, config: Config, batch: int
+    ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray]]:
         """The group's share of the batch loss: its squared error over 3 batch, plus
         the interlevel loss (and the distortion loss) over the batch's rays.
 
-        pixels: [group, 3] colours, or with --random_background [group, 4] premultiplied
-          colours and alpha: both the pixels and the render are composited on each ray's
-          random colour, so that a ray of an opaque pixel must end opaque (a background
-          left part transparent would show the colour), whatever --white_background says.
+        With --random_background both the pixels and the render are composited on each
+        ray's random colour, so that a ray of an opaque pixel must end opaque (a
+        background left part transparent would show the colour), whatever
+        --white_background says.
         """
-        draws, background = per_ray
-        proposals, final = forward(params, rays, config, draws, per_group)
+        pixels = group.pixels
+        draws, background = group.per_ray
+        proposals, final = forward(params, group.rays, config, draws, group.per_group)
         rgb = final["rgb"]
         if background is not None:
             if config.white_background:  # forward put white behind; take it away.
