@@ -73,6 +73,7 @@ from jaxnerf import devices
 from jaxnerf.errors import run_main
 from jaxnerf.nerf import model, rays, reference
 from jaxnerf.nerf.samplers import hierarchical
+from jaxnerf.nerf.samplers.base import group_size
 from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.reports import run_folders
 from jaxnerf.runs import run_folder
@@ -149,7 +150,7 @@ def time_train_step(config: config_lib.Config, steps: int) -> dict:
         "seconds_per_step": seconds,
         "paired_fraction_of_peak": timed["paired_fraction"],
         "rays_per_sec": config.batch_size / seconds,
-        "rays_per_group": sampler_for(config).group_size(config.batch_size, config),
+        "rays_per_group": group_size(sampler_for(config), config.batch_size, config),
         "gflop_per_step": flops / 1e9,
         "gflops": flops / seconds / 1e9,
         "temp_bytes": getattr(memory, "temp_size_in_bytes", None),

@@ -104,6 +104,6 @@ def test_the_occupancy_sampler_trains_in_contracted_space_and_renders_the_same_i
         batch_size=64, grid_update_every=4, grid_warmup_steps=4, max_steps=40, lr_warmup_steps=2,
         samples_per_ray=24, train_piece_samples=0,
     ).validate().for_compile()  # fmt: skip
-    assert sampler_for(config).name == "occupancy"
+    assert sampler_for(config).kind.name == "occupancy"
     state, _, _ = train_on_a_grey_world(config, _rays(256, seed=2), 24)
     assert float(state.sampler_state.occupied.mean()) < 1.0  # The grid was updated.

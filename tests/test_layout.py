@@ -291,7 +291,7 @@ def test_every_sampler_name_has_its_implementation():
 
     assert tuple(registry.SAMPLERS) == tuple(sampler_options.KINDS)
     for name, sampler in registry.SAMPLERS.items():
-        assert sampler.kind is sampler_options.KINDS[name] and sampler.name == name
+        assert sampler.kind is sampler_options.KINDS[name]
         assert set(sampler.sums) >= {"acc_min", "acc_max"}
 
 

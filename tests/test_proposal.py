@@ -13,7 +13,7 @@ from jaxnerf.config import Config
 from jaxnerf.errors import ConfigError
 from jaxnerf.nerf import contraction, model
 from jaxnerf.nerf.rays import Rays, unit_vectors
-from jaxnerf.nerf.samplers import proposal
+from jaxnerf.nerf.samplers import base, proposal
 from jaxnerf.nerf.samplers.base import Group
 from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.training import train_step
@@ -125,8 +125,8 @@ def test_renders_run_in_groups_of_eight_times_the_training_samples_with_the_same
     assert sampler.samples_per_ray(auto) == 18
     # The same 4096 rays: training groups of the largest divisor <= 12288 // 18 = 682,
     # render groups of the largest <= 8 * 12288 // 18 = 5461.
-    assert sampler.group_size(4096, auto) == 512
-    assert sampler.render_group_size(4096, auto) == 4096
+    assert base.group_size(sampler, 4096, auto) == 512
+    assert base.render_group_size(sampler, 4096, auto) == 4096
     # Parameters far from their initial zeros, so that every ray has colour and density.
     state = train_step.init_state(auto)
     leaves, tree = jax.tree.flatten(state.params)

@@ -11,6 +11,7 @@ from jaxnerf import devices
 from jaxnerf.config import Config
 from jaxnerf.nerf import grouping, model, rays, reference
 from jaxnerf.nerf.samplers import hierarchical
+from jaxnerf.nerf.samplers.base import group_size
 from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.training import train_step
 
@@ -112,7 +113,7 @@ def test_grouping_changes_only_the_order_of_sums(config):
     loss_and_grads = jax.jit(train_step.loss_and_grads, static_argnames=("config", "mesh"))
     for group_rays in (24, 3):
         cfg = dataclasses.replace(config, group_rays=group_rays)
-        assert sampler_for(cfg).group_size(24, cfg) == group_rays
+        assert group_size(sampler_for(cfg), 24, cfg) == group_rays
         loss, stats, grads = loss_and_grads(params, None, jax.random.key(7), batch, pixels, cfg)
         outputs.append((loss, stats, grads))
     for loss, stats, grads in outputs[1:]:
@@ -125,13 +126,14 @@ def test_grouping_changes_only_the_order_of_sums(config):
 
 def test_group_size_divides_the_batch_and_splits_over_devices(config):
     cpu_auto = dataclasses.replace(config, num_coarse_samples=64, num_fine_samples=128)
-    assert sampler_for(cpu_auto).group_size(1024, cpu_auto) == grouping.CPU_SAMPLES_PER_GROUP // 192
+    expected = grouping.CPU_SAMPLES_PER_GROUP // 192
+    assert group_size(sampler_for(cpu_auto), 1024, cpu_auto) == expected
     # The largest multiple of the device count that divides the batch and is at most
     # the target (worked out by hand), so groups really are smaller than the batch.
     cases = [(24, 5, 1, 4), (1000, 64, 8, 40), (96, 1, 4, 4), (7, 3, 1, 1), (48, 48, 2, 48)]
     for batch, target, num_devices, expected in cases:
         cfg = dataclasses.replace(config, group_rays=target)
-        got = sampler_for(cfg).group_size(batch, cfg, num_devices)
+        got = group_size(sampler_for(cfg), batch, cfg, num_devices)
         assert got == expected, (batch, target, num_devices)
 
 

@@ -17,7 +17,7 @@ from jaxnerf.config import Config
 from jaxnerf.metrics.image_quality import mse_to_psnr
 from jaxnerf.nerf import grouping, model
 from jaxnerf.nerf import rays as rays_lib
-from jaxnerf.nerf.samplers.base import Group, combine_sums, zero_sums
+from jaxnerf.nerf.samplers.base import Group, combine_sums, group_size, zero_sums
 from jaxnerf.nerf.samplers.registry import sampler_for
 from jaxnerf.training import ray_store
 
@@ -173,7 +173,7 @@ def loss_and_grads(
     """
     sampler = sampler_for(config)
     batch = pixels.shape[0]
-    num_groups = batch // sampler.group_size(batch, config, 1 if mesh is None else mesh.size)
+    num_groups = batch // group_size(sampler, batch, config, 1 if mesh is None else mesh.size)
     draws = sampler.draws(key, batch, num_groups, config, jnp.asarray(step))
     grad_fn = jax.value_and_grad(sampler.group_loss, has_aux=True)
     if num_groups == 1:

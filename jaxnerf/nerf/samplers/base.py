@@ -137,11 +137,6 @@ class Sampler:
     # by default.
     cpu_render_samples_per_group: int = grouping.CPU_SAMPLES_PER_GROUP
 
-    @property
-    def name(self) -> str:
-        """--sampler's value for it."""
-        return self.kind.name
-
     # Parameters and state.
 
     def network_names(self, config: Config) -> tuple[str, ...]:
@@ -177,19 +172,6 @@ class Sampler:
         """Network evaluations per ray a training batch is sized for (grouping, memory)."""
         raise NotImplementedError
 
-    def group_size(self, batch: int, config: Config, num_devices: int = 1) -> int:
-        """Rays per group of a training batch of `batch` rays (grouping.group_size)."""
-        return grouping.group_size(batch, config, self.samples_per_ray(config), num_devices)
-
-    def render_group_size(self, batch: int, config: Config, num_devices: int = 1) -> int:
-        """Rays per group of a render chunk of `batch` rays (grouping.group_size, at
-        cpu_render_samples_per_group samples a group on a CPU). How rays are grouped
-        in a render changes the speed and the float rounding, nothing else."""
-        return grouping.group_size(
-            batch, config, self.samples_per_ray(config), num_devices,
-            self.cpu_render_samples_per_group,
-        )  # fmt: skip
-
     def draws(
         self, key: jax.Array, batch: int, num_groups: int, config: Config, step: jax.Array
     ) -> Draws:
@@ -224,25 +206,12 @@ class Sampler:
         int32 where the evaluations differ from ray to ray}."""
         raise NotImplementedError
 
-    def render_in_groups(
-        self, render_group: Any, rays: Rays, config: Config, mesh: Mesh | None
-    ) -> dict[str, jnp.ndarray]:
-        """render_group (rays [group] -> outputs) over a chunk, group after group
-        (render_group_size): one group's activations at a time stay in cache."""
-        num_devices = 1 if mesh is None else mesh.size
-        batch = rays.origins.shape[0]
-        num_groups = batch // self.render_group_size(batch, config, num_devices)
-        if num_groups == 1:
-            return render_group(rays)
-        groups = grouping.to_groups(rays, num_groups, mesh)
-        return grouping.from_groups(jax.lax.map(render_group, groups))
-
     def chunk_limits(self, budget: int, config: Config, num_devices: int) -> tuple[int, int]:
         """(multiple, largest): render chunks are multiples of `multiple` rays, and at
         most `largest` fit in `budget` bytes. This default is for samplers whose rays all
         take samples_per_ray samples, rendered by render_in_groups."""
         samples = self.samples_per_ray(config)
-        group = self.render_group_size(grouping.MAX_AUTO_CHUNK, config, num_devices)
+        group = render_group_size(self, grouping.MAX_AUTO_CHUNK, config, num_devices)
         if group < grouping.MAX_AUTO_CHUNK:  # Grouped (CPU): one group's activations at a time.
             return group, (budget - group * samples * render_sample_bytes(config)) // RAY_IO_BYTES
         # The whole chunk at once: every ray holds its samples' activations.
@@ -257,3 +226,33 @@ class Sampler:
     def step_evaluations_per_ray(self, stats: dict, config: Config) -> float:
         """Network evaluations per ray of a train step, from its statistics."""
         return float(stats["samples_per_ray"])
+
+
+def group_size(sampler: Sampler, batch: int, config: Config, num_devices: int = 1) -> int:
+    """Rays per group of a training batch of `batch` rays (grouping.group_size, at the
+    sampler's samples per ray)."""
+    return grouping.group_size(batch, config, sampler.samples_per_ray(config), num_devices)
+
+
+def render_group_size(sampler: Sampler, batch: int, config: Config, num_devices: int = 1) -> int:
+    """Rays per group of a render chunk of `batch` rays (grouping.group_size, at the
+    sampler's cpu_render_samples_per_group samples a group on a CPU). How rays are
+    grouped in a render changes the speed and the float rounding, nothing else."""
+    return grouping.group_size(
+        batch, config, sampler.samples_per_ray(config), num_devices,
+        sampler.cpu_render_samples_per_group,
+    )  # fmt: skip
+
+
+def render_in_groups(
+    sampler: Sampler, render_group: Any, rays: Rays, config: Config, mesh: Mesh | None
+) -> dict[str, jnp.ndarray]:
+    """render_group (rays [group] -> outputs) over a chunk of the sampler's rays, group
+    after group (render_group_size): one group's activations at a time stay in cache."""
+    num_devices = 1 if mesh is None else mesh.size
+    batch = rays.origins.shape[0]
+    num_groups = batch // render_group_size(sampler, batch, config, num_devices)
+    if num_groups == 1:
+        return render_group(rays)
+    groups = grouping.to_groups(rays, num_groups, mesh)
+    return grouping.from_groups(jax.lax.map(render_group, groups))

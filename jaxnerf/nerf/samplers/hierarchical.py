@@ -15,7 +15,14 @@ from jaxnerf.nerf import networks, sampling, volume_rendering
 from jaxnerf.nerf.networks import Params, make_mlp, point_inputs, viewdir_inputs
 from jaxnerf.nerf.rays import Rays
 from jaxnerf.nerf.samplers import hierarchical_options
-from jaxnerf.nerf.samplers.base import Draws, Group, Sampler, opacity_statistics, opacity_sums
+from jaxnerf.nerf.samplers.base import (
+    Draws,
+    Group,
+    Sampler,
+    opacity_statistics,
+    opacity_sums,
+    render_in_groups,
+)
 
 
 class RayNoise(NamedTuple):
@@ -169,7 +176,7 @@ class Hierarchical(Sampler):
             return {"rgb": result.rgb, "depth": result.depth, "disparity": result.disparity,
                     "acc": result.acc}  # fmt: skip
 
-        return self.render_in_groups(render_group, rays, config, mesh)
+        return render_in_groups(self, render_group, rays, config, mesh)
 
 
 HIERARCHICAL = Hierarchical()

@@ -33,6 +33,7 @@ from jaxnerf.nerf.samplers.base import (
     on_background,
     opacity_statistics,
     opacity_sums,
+    render_in_groups,
 )
 
 # The proposal networks' hash encodings (nerfacto's proposal fields): 5 levels of 2
@@ -298,7 +299,7 @@ class ProposalSampler(Sampler):
             _, final = forward(params, group_rays, config)
             return {name: final[name] for name in ("rgb", "depth", "disparity", "acc")}
 
-        return self.render_in_groups(render_group, rays, config, mesh)
+        return render_in_groups(self, render_group, rays, config, mesh)
 
     def step_evaluations_per_ray(self, stats: dict, config: Config) -> float:
         return float(self.samples_per_ray(config))

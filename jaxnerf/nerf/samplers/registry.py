@@ -16,7 +16,7 @@ from jaxnerf.nerf.samplers.occupancy import OCCUPANCY
 from jaxnerf.nerf.samplers.proposal import PROPOSAL
 
 SAMPLERS: dict[str, Sampler] = {
-    sampler.name: sampler for sampler in (HIERARCHICAL, OCCUPANCY, PROPOSAL)
+    sampler.kind.name: sampler for sampler in (HIERARCHICAL, OCCUPANCY, PROPOSAL)
 }
 
 
