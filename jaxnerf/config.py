@@ -35,7 +35,8 @@ from jaxnerf.viewer.viewer_options import ViewerOptions
 @dataclasses.dataclass(frozen=True)
 class Config(
     # A dataclass takes its bases' fields from the last base to the first: these are in
-    # the fields' (and --helpfull's) order backwards, the scene's fields first.
+    # the fields' order backwards, the scene's fields first (the order of config_fields,
+    # of run.flags and of the names in a resume's "other values" message).
     HostOptions,
     ViewerOptions,
     RunOptions,

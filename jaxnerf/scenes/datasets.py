@@ -31,7 +31,7 @@ def bounds_reader_of(dataset: str) -> BoundsReader | None:
     cameras from the origin -/+ 1); None where they are flags (Blender, LLFF).
 
     config_from_flags and the sweep planner fill the unset --near/--far with it
-    (config.with_default_bounds).
+    (config_flags.with_default_bounds).
     """
     return deepvoxels_config_bounds if dataset == "deepvoxels" else None
 

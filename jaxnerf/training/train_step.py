@@ -160,7 +160,7 @@ def loss_and_grads(
     step: jax.Array | int = 0,
 ) -> tuple[jnp.ndarray, dict[str, jnp.ndarray], Any]:
     """The sampler's loss against pixels [batch, C], its statistics and its gradient,
-    computed group by group (Sampler.group_size).
+    computed group by group (samplers.base.group_size).
 
     The draws of the whole batch are made first (Sampler.draws), so that the
     hierarchical sampler's result is the same, up to the order of float sums, whatever

@@ -1,8 +1,10 @@
 """The one place that maps a sampler's name (--sampler) to its implementation.
 
-Adding a sampler is its module and its options module (with its kind) beside these,
-the sampler in SAMPLERS here and its kind in sampler_options.KINDS, which --sampler is
-checked against (a layout test keeps the two the same)."""
+Adding a sampler is its module and its options module (with its kind) beside these;
+the options module among those sampler_options.KINDS is built from (which --sampler is
+checked against) and its options class among Config's bases; the sampler in SAMPLERS
+here; its entries in reports/sample_budgets.BUDGETS and viewer/sampler_controls.CONTROLS
+(layout tests keep all of them the same)."""
 
 from __future__ import annotations
 
