@@ -56,6 +56,14 @@ def _memory_range() -> str:
     return f"{min(peaks):.1f} to {max(peaks):.1f} GiB"
 
 
+def _suite(part: str, words: str) -> str:
+    """The test suite's record (test_suite.json) in the README's words."""
+    run = _json("test_suite.json")[part]
+    minutes, seconds = divmod(round(run["seconds"]), 60)
+    took = f"{minutes} min {seconds} s" if minutes else f"{seconds} s"
+    return words.format(took=took, **run)
+
+
 @dataclasses.dataclass(frozen=True)
 class Quote:
     measurement: str
@@ -89,6 +97,11 @@ QUOTES = (
           ("docs/performance.md",)),
     Quote("the range of the paper presets' step peaks (device_memory.json)", _memory_range,
           ("docs/training.md",)),
+    Quote("the whole test suite (test_suite.json)",
+          lambda: _suite("whole", "({passed} tests pass, {skipped} skipped by design) took {took}"),
+          ("README.md",)),
+    Quote("the tests not marked slow (test_suite.json)",
+          lambda: _suite("not_slow", "took {took} ({passed} tests)"), ("README.md",)),
 )  # fmt: skip
 
 
