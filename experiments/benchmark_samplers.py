@@ -98,7 +98,7 @@ def time_run_train_step(
         elif everywhere is not None:
             result[name] = everywhere
     if sampler.kind.grouping_changes_training:  # A budget of samples per ray.
-        result["budget_per_ray"] = sampler.samples_per_ray(config)
+        result["budget_per_ray"] = sampler.sizing_samples_per_ray(config)
     return result, state
 
 

@@ -127,7 +127,7 @@ def preset_memory(name: str, render_chunk: int) -> dict:
     return {
         "preset": name,
         "batch_size": config.batch_size,
-        "samples_per_ray": sampler_for(config).samples_per_ray(config),
+        "samples_per_ray": sampler_for(config).sizing_samples_per_ray(config),
         "scene": f"{scene}: {images} views at {width}x{height}",
         "train_rays": num_rays,
         "step": dataclasses.asdict(step) | {"peak": step.peak},

@@ -25,7 +25,7 @@ from jaxnerf.nerf.network_options import NetworkOptions
 from jaxnerf.nerf.samplers.hierarchical_options import HierarchicalOptions
 from jaxnerf.nerf.samplers.occupancy_options import OccupancyOptions
 from jaxnerf.nerf.samplers.proposal_options import ProposalOptions
-from jaxnerf.nerf.samplers.sampler_options import SamplerOptions
+from jaxnerf.nerf.samplers.sampler_options import KINDS, SamplerOptions
 from jaxnerf.runs.run_options import RunOptions
 from jaxnerf.scenes.scene_options import SceneOptions
 from jaxnerf.training.optimisation_options import OptimisationOptions
@@ -110,6 +110,13 @@ class Config(
         unknown = sorted(set(values) - known)
         if unknown:
             raise ConfigError(f"{path} has unknown fields {unknown}: written by another version?")
+        # What a saved run is asked first (its sampler's kind), so checked on reading.
+        sampler = values.get("sampler", "hierarchical")
+        if sampler not in KINDS:
+            raise ConfigError(
+                f"{path} names --sampler={sampler!r}, none of {', '.join(KINDS)}: written by "
+                "another version?"
+            )
         return cls(**values)
 
 

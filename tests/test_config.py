@@ -216,3 +216,12 @@ def test_the_demo_preset_lies_beneath_the_bare_command_only():
     hierarchical = config_flags.read_flagfile(REPO_ROOT / "experiments" / "demo_hierarchical.flags")
     with pytest.raises(ConfigError, match="random_background"):
         Config(**{**demo, **hierarchical}).validate()
+
+
+def test_a_saved_config_of_an_unknown_sampler_is_refused_naming_the_file(tmp_path):
+    path = tmp_path / "config.json"
+    path.write_text(Config(sampler="warp").to_json())
+    with pytest.raises(ConfigError, match=r"config.json names --sampler='warp', none of hier"):
+        Config.load(path)
+    path.write_text(Config(sampler="proposal").to_json())
+    assert Config.load(path).sampler_kind.name == "proposal"

@@ -124,7 +124,7 @@ def test_the_device_memory_record_is_of_todays_presets():
         config = device_memory.preset_config(record["preset"])
         assert record["batch_size"] == config.batch_size, record["preset"]
         sampler = device_memory.sampler_for(config)
-        assert record["samples_per_ray"] == sampler.samples_per_ray(config)
+        assert record["samples_per_ray"] == sampler.sizing_samples_per_ray(config)
 
 
 def test_no_page_or_record_in_docs_holds_a_machines_absolute_path():

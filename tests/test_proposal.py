@@ -122,7 +122,7 @@ def test_the_proposal_sampler_trains_and_renders_the_same_in_any_chunk():
 def test_renders_run_in_groups_of_eight_times_the_training_samples_with_the_same_pixels():
     auto = dataclasses.replace(TINY, group_rays=0)
     sampler = sampler_for(auto)
-    assert sampler.samples_per_ray(auto) == 18
+    assert sampler.sizing_samples_per_ray(auto) == 18
     # The same 4096 rays: training groups of the largest divisor <= 12288 // 18 = 682,
     # render groups of the largest <= 8 * 12288 // 18 = 5461.
     assert base.group_size(sampler, 4096, auto) == 512

@@ -168,8 +168,10 @@ class Sampler:
 
     # Training.
 
-    def samples_per_ray(self, config: Config) -> int:
-        """Network evaluations per ray a training batch is sized for (grouping, memory)."""
+    def sizing_samples_per_ray(self, config: Config) -> int:
+        """The samples per ray that training groups, render groups and memory are sized
+        for (not --samples_per_ray, the occupancy sampler's budget, nor the evaluations a
+        ray costs: evaluations_per_ray)."""
         raise NotImplementedError
 
     def draws(
@@ -210,7 +212,7 @@ class Sampler:
         """(multiple, largest): render chunks are multiples of `multiple` rays, and at
         most `largest` fit in `budget` bytes. This default is for samplers whose rays all
         take samples_per_ray samples, rendered by render_in_groups."""
-        samples = self.samples_per_ray(config)
+        samples = self.sizing_samples_per_ray(config)
         group = render_group_size(self, grouping.MAX_AUTO_CHUNK, config, num_devices)
         if group < grouping.MAX_AUTO_CHUNK:  # Grouped (CPU): one group's activations at a time.
             return group, (budget - group * samples * render_sample_bytes(config)) // RAY_IO_BYTES
@@ -221,7 +223,7 @@ class Sampler:
         """Network evaluations each ray of a rendered image cost (render_image's dict)."""
         if "samples" in image:
             return image["samples"]
-        return np.full(image["acc"].shape, self.samples_per_ray(config), np.int32)
+        return np.full(image["acc"].shape, self.sizing_samples_per_ray(config), np.int32)
 
     def step_evaluations_per_ray(self, stats: dict, config: Config) -> float:
         """Network evaluations per ray of a train step, from its statistics."""
@@ -231,7 +233,7 @@ class Sampler:
 def group_size(sampler: Sampler, batch: int, config: Config, num_devices: int = 1) -> int:
     """Rays per group of a training batch of `batch` rays (grouping.group_size, at the
     sampler's samples per ray)."""
-    return grouping.group_size(batch, config, sampler.samples_per_ray(config), num_devices)
+    return grouping.group_size(batch, config, sampler.sizing_samples_per_ray(config), num_devices)
 
 
 def render_group_size(sampler: Sampler, batch: int, config: Config, num_devices: int = 1) -> int:
@@ -239,7 +241,7 @@ def render_group_size(sampler: Sampler, batch: int, config: Config, num_devices:
     sampler's cpu_render_samples_per_group samples a group on a CPU). How rays are
     grouped in a render changes the speed and the float rounding, nothing else."""
     return grouping.group_size(
-        batch, config, sampler.samples_per_ray(config), num_devices,
+        batch, config, sampler.sizing_samples_per_ray(config), num_devices,
         sampler.cpu_render_samples_per_group,
     )  # fmt: skip
 

@@ -124,7 +124,7 @@ class Hierarchical(Sampler):
     def scene_network(self, config: Config) -> str:
         return self.network_names(config)[-1]  # The fine network, where there is one.
 
-    def samples_per_ray(self, config: Config) -> int:
+    def sizing_samples_per_ray(self, config: Config) -> int:
         return config.num_coarse_samples + config.num_fine_samples
 
     def _evaluations(self, config: Config) -> int:

@@ -169,7 +169,7 @@ class Occupancy(Sampler):
     def state_stats(self, state: grid_lib.OccupancyGrid) -> dict[str, jnp.ndarray]:
         return {"grid_occupied": jnp.mean(state.occupied.astype(jnp.float32))}
 
-    def samples_per_ray(self, config: Config) -> int:
+    def sizing_samples_per_ray(self, config: Config) -> int:
         return config.samples_per_ray
 
     def draws(

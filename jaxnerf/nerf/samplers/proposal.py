@@ -228,7 +228,7 @@ class ProposalSampler(Sampler):
             params[f"proposal_{level}"] = networks.network_params(level_key, shapes)
         return params
 
-    def samples_per_ray(self, config: Config) -> int:
+    def sizing_samples_per_ray(self, config: Config) -> int:
         return config.proposal_levels * config.proposal_samples + config.final_samples
 
     def draws(
@@ -302,7 +302,7 @@ class ProposalSampler(Sampler):
         return render_in_groups(self, render_group, rays, config, mesh)
 
     def step_evaluations_per_ray(self, stats: dict, config: Config) -> float:
-        return float(self.samples_per_ray(config))
+        return float(self.sizing_samples_per_ray(config))
 
 
 PROPOSAL = ProposalSampler()
