@@ -67,6 +67,13 @@ def test_the_installed_package_is_no_checkout(installed, tmp_path):
     assert REPO_ROOT not in pathlib.Path(where.stdout.strip()).parents, where.stdout
     missing = _run(installed, tmp_path, "-c", "import experiments")
     assert missing.returncode != 0 and "No module named 'experiments'" in missing.stderr
+    # The demo preset (what `python -m jaxnerf.train` runs with no flags) ships with it.
+    code = "from jaxnerf import config_flags as c; print(c.DEMO_FLAGFILE, c.demo_preset())"
+    demo = _run(installed, tmp_path, "-c", code)
+    assert demo.returncode == 0, demo.stderr
+    shipped, values = demo.stdout.split(" ", 1)
+    assert pathlib.Path(shipped).parent == pathlib.Path(where.stdout.strip()).parent
+    assert "'sampler': 'occupancy'" in values
 
 
 def test_an_installed_sweep_and_training_run_from_another_folder(installed, tmp_path):
