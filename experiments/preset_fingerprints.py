@@ -236,13 +236,14 @@ def _commit() -> str:
 
 def written(record: dict[str, Any] | None, found: dict[str, Any]) -> dict[str, Any]:
     """The record with found's values, this machine's arithmetic replaced."""
+    commit = _commit()
     machines = [m for m in (record or {}).get("machines", []) if m["machine"] != machine_key()]
-    machines.append({"machine": machine_key(), "commit": _commit(),
+    machines.append({"machine": machine_key(), "commit": commit,
                      "presets": found["arithmetic"]})  # fmt: skip
     return {
         "what": "experiments/preset_fingerprints.py's docstring",
         "command": "python -m experiments.preset_fingerprints --write",
-        "commit": _commit(),
+        "commit": commit,
         "configs": found["configs"],
         "sweeps": found["sweeps"],
         "machines": machines,

@@ -13,6 +13,7 @@ each (--ray_cpus_per_run=1, --cpus_per_run=1).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -157,13 +158,21 @@ def _training(run_dir: pathlib.Path) -> bool:
     return bool(saved) and "60" not in saved
 
 
-def _finish(proc: subprocess.Popen, timeout: float = 240) -> str:
+@contextlib.contextmanager
+def _killed_at_the_end(proc: subprocess.Popen):
+    """The sweep's process group, killed (and reaped) when the block ends with it still
+    running (an assertion or a timeout inside): no test leaves a driver behind."""
     try:
-        output, _ = proc.communicate(timeout=timeout)
+        yield proc
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 240) -> str:
+    with _killed_at_the_end(proc):
+        output, _ = proc.communicate(timeout=timeout)
     return output
 
 
@@ -207,7 +216,7 @@ def test_a_ray_sweep_stopped_and_resumed_over_two_nodes_equals_the_local_one(
     sweep_dir = inputs["root"] / "ray"
     proc = _ray_sweep(inputs, cluster, sweep_dir)
     deadline = time.monotonic() + 180
-    try:
+    with _killed_at_the_end(proc):
         # A run trains past its first checkpoint.
         while not any(_training(run_dir) for run_dir in sweep_dir.glob("*__*")):
             assert proc.poll() is None, proc.stdout.read()
@@ -215,9 +224,6 @@ def test_a_ray_sweep_stopped_and_resumed_over_two_nodes_equals_the_local_one(
             time.sleep(0.02)
         proc.send_signal(signal.SIGTERM)
         stopped_output = _finish(proc, timeout=120)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 130, stopped_output
     assert "re-run the same command to resume" in stopped_output, stopped_output
     stopped = []
@@ -321,13 +327,10 @@ def test_a_lost_node_loses_nothing(inputs, cluster, local_sweep):
     the results are the uninterrupted sweep's, bit for bit."""
     sweep_dir = inputs["root"] / "ray_lost"
     proc = _ray_sweep(inputs, cluster, sweep_dir, seeds="0")  # A run on each node.
-    try:
+    with _killed_at_the_end(proc):
         victim = _training_on(proc, sweep_dir, "second")
         cluster.lose("second")
         output = _finish(proc, timeout=300)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 0, output
     _check_retried(victim, output, local_sweep, sweep_dir, "second", "its node was lost")
     assert "on node head" in _attempt_headers(victim)[1]
@@ -375,11 +378,8 @@ def test_a_partitioned_node_writes_nothing_after_its_run_is_retried(inputs, clus
                 os.kill(pid, signal.SIGCONT)
             except ProcessLookupError:
                 pass
-    try:
+    with _killed_at_the_end(proc):
         output = _finish(proc, timeout=300)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 0, output
     _check_retried(victim, output, local_sweep, sweep_dir, "cut", "its node was lost")
     # Nothing of the stale attempt reached the log after the retry's header: neither
@@ -397,7 +397,7 @@ def test_a_crashed_worker_is_retried_and_named(inputs, cluster, local_sweep):
     again, saying the worker died, not the node."""
     sweep_dir = inputs["root"] / "ray_worker"
     proc = _ray_sweep(inputs, cluster, sweep_dir, seeds="0")
-    try:
+    with _killed_at_the_end(proc):
         victim = _training_on(proc, sweep_dir, "head")
         (trainer,) = [
             pid for pid in session_pids(cluster.nodes["head"].pid)
@@ -411,9 +411,6 @@ def test_a_crashed_worker_is_retried_and_named(inputs, cluster, local_sweep):
             assert time.monotonic() < deadline, "the trainer outlived its worker"
             time.sleep(0.05)
         output = _finish(proc, timeout=300)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 0, output
     reason = "its Ray worker process died (its node lives)"
     _check_retried(victim, output, local_sweep, sweep_dir, "head", reason)
